@@ -1,0 +1,24 @@
+# The two commands of the README: `make paper` (set up, then run the paper's experiment matrix)
+# and `make test` (set up, then run every test).
+VENV ?= .venv
+PY := $(VENV)/bin/python
+OUT ?= results/paper
+
+.PHONY: setup paper test clean
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@
+
+setup: $(VENV)/.installed
+
+paper: setup
+	$(VENV)/bin/hil paper --out $(OUT)
+
+test: setup
+	$(PY) -m pytest -q -rs
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,150 @@
+"""`hil`: the bench's command line. Each subcommand builds one RunConfig and hands it on."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .config import CONTOUR_NAMES, CONTROLLERS, SETS, ConfigError, RunConfig
+
+
+def _add_case_arguments(p: argparse.ArgumentParser, single: bool = True) -> None:
+    if single:
+        p.add_argument("--controller", choices=CONTROLLERS, default="dcarc")
+        p.add_argument("--contour", choices=CONTOUR_NAMES, default="circle")
+        p.add_argument("--set", type=int, choices=SETS, default=1, dest="set_number")
+    p.add_argument("--duration", type=float, default=6.5, help="seconds of simulated time (default 6.5)")
+    p.add_argument("--period", type=float, default=0.0002, help="control period Ts [s] (default 0.0002)")
+    p.add_argument("--fmu", default=None, help="a plant FMU with the bench's variable names (default: build ours)")
+    p.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version of our FMU (default 2)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a plant FMU parameter, repeatable (e.g. --param cog1_x=0)")
+    p.add_argument("--out", required=True, help="output directory")
+
+
+def _parse_params(items: list[str]) -> dict[str, float]:
+    params = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep or not name:
+                raise ValueError
+            params[name.strip()] = float(value)
+        except ValueError:
+            raise ConfigError(f"--param: {item!r} is not NAME=NUMBER") from None
+    return params
+
+
+def _config(args) -> RunConfig:
+    return RunConfig(
+        controller=getattr(args, "controller", "dcarc"),
+        contour=getattr(args, "contour", "circle"),
+        set=getattr(args, "set_number", 1),
+        duration=args.duration,
+        period=args.period,
+        fmu=args.fmu,
+        fmi_version=args.fmi,
+        plant_parameters=_parse_params(args.param),
+        out=args.out,
+    ).validate()
+
+
+def cmd_reference(args) -> int:
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from .reference import Interrupted, run_reference, write_run
+
+    cfg = _config(args)
+    out = Path(args.out)
+    console = Console(stderr=True)
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task(f"{cfg.controller} {cfg.contour} set {cfg.set}", total=cfg.cycles)
+        try:
+            cycles = run_reference(cfg, progress=lambda n: bar.update(task, advance=n))
+        except Interrupted as exc:
+            write_run(out, cfg, exc.cycles)
+            console.print(f"interrupted: wrote the {exc.cycles.size} completed cycles to {out}")
+            return 130
+    idx = write_run(out, cfg, cycles)
+    st = idx["settled"]
+    print(f"{cfg.controller} {cfg.contour} set {cfg.set}: {idx['cycles']} cycles; "
+          f"εc,rms {idx['ec_rms_um']:.2f} µm, εcM {idx['ec_max_um']:.2f} µm; "
+          f"settled (t ≥ 0.5 s) εc,rms {st['ec_rms_um']:.2f} µm, εcM {st['ec_max_um']:.2f} µm; "
+          f"u rms {idx['u_rms_V'][0]:.3f}/{idx['u_rms_V'][1]:.3f} V -> {out / 'indexes.json'}")
+    return 0
+
+
+def cmd_paper(args) -> int:
+    from rich.console import Console
+
+    from .paper import run_paper
+
+    cfg = _config(args)
+    out = Path(args.out)
+    results = run_paper(cfg, out, jobs=args.jobs, console=Console(stderr=True))
+    for contour, number in (("circle", 1), ("ellipse", 2)):
+        print((out / f"table{number}.md").read_text())
+    print(f"{len(results)} cases -> {out / 'results.json'}")
+    return 0
+
+
+def cmd_build_fmu(args) -> int:
+    from plant_fmu import build
+
+    return build.run(args)
+
+
+def cmd_busload(args) -> int:
+    from . import busload
+
+    return busload.run(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hil", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("reference", help="one case, controller and FMU in one process (no bus)")
+    _add_case_arguments(p)
+    p.set_defaults(func=cmd_reference)
+
+    p = sub.add_parser("paper", help="all 18 cases of the paper, tables and figures")
+    _add_case_arguments(p, single=False)
+    p.add_argument("--jobs", type=int, default=None, help="parallel cases (default: one per core)")
+    p.set_defaults(func=cmd_paper)
+
+    p = sub.add_parser("build-fmu", help="build the gantry FMUs (FMI 2.0 and 3.0) into the cache")
+    from plant_fmu import build
+
+    build.add_arguments(p)
+    p.set_defaults(func=cmd_build_fmu)
+
+    p = sub.add_parser("busload", help="worst-case bus time of one cycle's CANopen frames")
+    from . import busload
+
+    busload.add_arguments(p)
+    p.set_defaults(func=cmd_busload)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("hil: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a clear one-line error for every expected failure
+        from plant_fmu.build import FMUBuildError
+        from plant_fmu.fmu import FMUError
+
+        if isinstance(exc, (ConfigError, FMUError, FMUBuildError, ValueError, OSError)):
+            print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""`hil reference`: the in-process closed loop that every bus path is checked against."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.canopen_schedule import torque_to_volts
+from hil.cli import main
+from hil.record import load_cycles
+
+ROOT = Path(__file__).resolve().parents[1]
+CONTRACT = ["ec_rms_um", "ec_max_um", "u_rms_V", "true_ec_rms_um", "true_ec_max_um",
+            "first_period", "settled", "cycles", "config"]
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref")
+    rc = main(["reference", "--controller", "dcarc", "--contour", "ellipse", "--set", "3",
+               "--duration", "0.6", "--out", str(out)])
+    assert rc == 0
+    return out
+
+
+def test_indexes_contract(short_run):
+    idx = json.loads((short_run / "indexes.json").read_text())
+    for key in CONTRACT:
+        assert key in idx, key
+    for window in ("first_period", "settled"):
+        for key in ("ec_rms_um", "ec_max_um", "true_ec_rms_um", "true_ec_max_um", "u_rms_V"):
+            assert key in idx[window], (window, key)
+    assert idx["cycles"] == 3000
+    assert idx["config"]["controller"] == "dcarc" and idx["config"]["set"] == 3
+    assert len(idx["u_rms_V"]) == 2
+    assert 0 < idx["settled"]["ec_rms_um"] < idx["ec_rms_um"]  # the start transient is excluded
+
+
+def test_one_period_delay_and_quantisation(short_run):
+    c = load_cycles(short_run / "cycles.npz")
+    # commands are 16-bit codes of 10/32767 V
+    np.testing.assert_array_equal(c["u_x"], [torque_to_volts(int(v)) for v in c["cmd_x"]])
+    assert 10.0 / 32767 <= 0.31e-3
+    # the command computed in cycle k acts over [t_{k+1}, t_{k+2}]: the force sampled at t_{k+2}
+    fc = 100.0  # force_constant [N/V]
+    np.testing.assert_allclose(c["force_x"][2:], fc * c["u_x"][:-2], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(c["force_y"][2:], fc * c["u_y"][:-2], rtol=1e-12, atol=1e-12)
+    assert np.all(c["force_x"][:2] == 0.0)
+    # encoder counts at 0.5 um
+    np.testing.assert_array_equal(c["enc_x"], np.floor(c["x"] / 0.5e-6 + 0.5).astype(int))
+
+
+def test_bad_input_is_a_clear_error(tmp_path, capsys):
+    assert main(["reference", "--duration", "0.01", "--param", "no_such_param=1", "--out", str(tmp_path)]) == 2
+    assert "no_such_param" in capsys.readouterr().err
+    assert main(["reference", "--duration", "0.01", "--fmu", str(tmp_path / "missing.fmu"),
+                 "--out", str(tmp_path)]) == 2
+    assert "missing.fmu" in capsys.readouterr().err
+    assert main(["reference", "--duration", "0.01", "--param", "cog1_x", "--out", str(tmp_path)]) == 2
+    assert "NAME=NUMBER" in capsys.readouterr().err
+    assert main(["reference", "--duration", "-1", "--out", str(tmp_path)]) == 2
+    assert "duration" in capsys.readouterr().err
+
+
+def test_ctrl_c_keeps_the_completed_cycles(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "reference", "--duration", "600",
+                             "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        time.sleep(6.0)  # FMU build (cached) and a few seconds of cycles
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err.decode()
+    idx = json.loads((out / "indexes.json").read_text())
+    assert 0 < idx["cycles"] < 3_000_000
+    assert load_cycles(out / "cycles.npz").size == idx["cycles"]
