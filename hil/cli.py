@@ -89,6 +89,62 @@ def cmd_paper(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from . import run as hilrun
+    from .bus import BusConfig
+
+    cfg = _config(args)
+    cfg.mode, cfg.profile, cfg.allow_overload = args.mode, args.profile, args.allow_overload
+    if args.nodes:
+        try:
+            cfg.node_ids = [int(n, 0) for n in args.nodes.split(",")]
+        except ValueError:
+            raise ConfigError(f"--nodes: {args.nodes!r} is not a comma-separated list of node IDs") from None
+    cfg.validate()
+    physical = BusConfig(bitrate=args.bitrate, data_bitrate=args.data_bitrate)
+    bus = BusConfig.parse(args.bus, bitrate=args.bitrate, data_bitrate=args.data_bitrate) if args.bus else None
+    out = Path(args.out)
+    console = Console(stderr=True)
+    cfg, busload = hilrun.prepare(cfg, physical, bus)
+    console.print(f"bus {cfg.bus['interface']}:{cfg.bus['channel']}, profile {cfg.profile}, "
+                  f"{cfg.mode}, worst-case bus load {100 * busload['load']:.1f} % of {cfg.period * 1e6:.0f} µs")
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task(f"{cfg.controller} {cfg.contour} set {cfg.set} over {cfg.bus['interface']}",
+                            total=cfg.cycles)
+        try:
+            idx = hilrun.run(cfg, out, busload, progress=lambda k: bar.update(task, completed=k))
+        except hilrun.RunError as exc:
+            console.print(f"[red]hil run: failed:[/red] {exc}")
+            return 1
+    st = idx["settled"]
+    print(f"{cfg.controller} {cfg.contour} set {cfg.set} over {cfg.bus['interface']} ({cfg.mode}): "
+          f"{idx['cycles']} cycles; εc,rms {idx['ec_rms_um']:.2f} µm, εcM {idx['ec_max_um']:.2f} µm; "
+          f"settled εc,rms {st['ec_rms_um']:.2f} µm; late RPDOs {idx['late_rpdo']}, overruns {idx['overruns']} "
+          f"-> {out / 'indexes.json'}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from . import bench
+
+    return bench.run(args)
+
+
+def cmd_vcan_test(args) -> int:
+    from . import vcan
+
+    return vcan.run(args)
+
+
+def cmd_decode(args) -> int:
+    from . import decode
+
+    return decode.run(args)
+
+
 def cmd_build_fmu(args) -> int:
     from plant_fmu import build
 
@@ -113,6 +169,38 @@ def build_parser() -> argparse.ArgumentParser:
     _add_case_arguments(p, single=False)
     p.add_argument("--jobs", type=int, default=None, help="parallel cases (default: one per core)")
     p.set_defaults(func=cmd_paper)
+
+    p = sub.add_parser("run", help="plant, controller (and logger) as processes over CAN")
+    _add_case_arguments(p)
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--profile", choices=("classical", "fd"), default="fd")
+    p.add_argument("--bus", default=None,
+                   help="INTERFACE[:CHANNEL]: socketcan:vcan0, socketcan:can0, udp_multicast (in a private "
+                        "namespace, as root); default: an existing vcan/can, else vcan0 if it can be made, else udp_multicast")
+    p.add_argument("--nodes", default=None, help="node IDs, comma separated (classical: x,y; fd: one)")
+    p.add_argument("--bitrate", type=int, default=1_000_000, help="physical nominal bitrate the schedule must fit")
+    p.add_argument("--data-bitrate", type=int, default=8_000_000, help="physical CAN FD data bitrate")
+    p.add_argument("--allow-overload", action="store_true",
+                   help="run a schedule that does not fit the physical bitrate (vcan experiments)")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("bench", help="benchmarks: figures, not pass/fail")
+    from . import bench
+
+    bench.add_arguments(p)
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("vcan-test", help="run the tests marked vcan on a real vcan0 (natively or in a VM)")
+    from . import vcan
+
+    vcan.add_arguments(p)
+    p.set_defaults(func=cmd_vcan_test)
+
+    p = sub.add_parser("decode", help="decode a CAN capture (candump -l) into per-cycle counts and commands")
+    from . import decode
+
+    decode.add_arguments(p)
+    p.set_defaults(func=cmd_decode)
 
     p = sub.add_parser("build-fmu", help="build the gantry FMUs (FMI 2.0 and 3.0) into the cache")
     from plant_fmu import build
@@ -140,7 +228,10 @@ def main(argv: list[str] | None = None) -> int:
         from plant_fmu.build import FMUBuildError
         from plant_fmu.fmu import FMUError
 
-        if isinstance(exc, (ConfigError, FMUError, FMUBuildError, ValueError, OSError)):
+        from .bus import BusError
+        from .netns import NamespaceError
+
+        if isinstance(exc, (ConfigError, FMUError, FMUBuildError, BusError, NamespaceError, ValueError, OSError)):
             print(f"hil {args.command}: error: {exc}", file=sys.stderr)
             return 2
         raise

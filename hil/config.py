@@ -60,6 +60,20 @@ class RunConfig:
     fmi_version: int = 2
     plant_parameters: dict[str, float] = field(default_factory=dict)
     out: str | None = None
+    # The bus (see hil.bus.BusConfig): interface, channel, fd, and the physical bitrates the
+    # schedule is checked against.
+    bus: dict[str, Any] = field(default_factory=dict)
+    node_ids: list[int] | None = None  # classical: one per axis (default 1, 2); fd: one (default 1)
+    allow_overload: bool = False  # run a schedule that would not fit the configured physical bus
+    heartbeat_ms: int = 100
+    consumer_timeout_ms: int = 1000
+    boot_timeout: float = 10.0
+    # Receivers poll for this long before they block (µs). Waking a blocked process costs 35-50 µs
+    # here; polling wins only where a core is free for each spinning process.
+    poll_us: int = 0
+    rt_priority: int | None = None  # SCHED_FIFO priority of the controller (plant: one less)
+    controller_cpu: int | None = None
+    plant_cpu: int | None = None
 
     def validate(self) -> "RunConfig":
         if self.controller not in CONTROLLERS:

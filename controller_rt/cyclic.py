@@ -1,0 +1,148 @@
+"""The cyclic path of the CANopen master: SYNC out, TPDOs in, control law, RPDOs out.
+
+Raw python-can frames with kernel filters and the precompiled codecs of hil.canopen_schedule;
+no canopen Notifier thread. Two modes:
+- lockstep: SYNC k+1 goes out as soon as cycle k's RPDOs are out (virtual time, deterministic);
+- realtime: SYNC k goes out at the absolute deadline t0 + k Ts (CLOCK_MONOTONIC).
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import can
+import numpy as np
+
+from hil import canopen_schedule as cs
+from hil.bus import recv_spin
+from hil.record import CONTROLLER_DTYPE
+
+from .core import ControllerCore
+
+log = logging.getLogger("hil.controller")
+
+CW_ENABLE_OPERATION = 0x000F
+CW_FAULT_BIT = 0x0008  # statusword bit 3
+
+
+class CyclicError(RuntimeError):
+    pass
+
+
+class CyclicMaster:
+    def __init__(self, bus: can.BusABC, profile, core: ControllerCore, cycles: int,
+                 tpdo_timeout: float = 2.0, spin_s: float = 0.0):
+        self.bus = bus
+        self.profile = profile
+        self.core = core
+        self.cycles = cycles
+        self.tpdo_timeout = tpdo_timeout
+        # polling pays across processes; between threads of one process it only fights for the GIL
+        self.spin_s = 0.0 if type(bus).__name__ == "VirtualBus" else spin_s
+        self.rows = np.zeros(cycles, CONTROLLER_DTYPE)
+        self.k = 0
+        self.counts = {"late_tpdo": 0, "emcy": 0, "overruns": 0, "unexpected": 0}
+        self.tpdo_ids = set(profile.tpdo_cob_ids)
+        self._sync = can.Message(arbitration_id=cs.SYNC, data=b"", is_extended_id=False)
+        self._n_tpdo = len(profile.tpdo_cob_ids)
+        self.stop_requested = False
+
+    def _send_rpdo(self, cx: int, cy: int) -> None:
+        for cob_id, data in self.profile.encode_rpdo(CW_ENABLE_OPERATION, cx, cy):
+            self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False,
+                                      is_fd=len(data) > 8, bitrate_switch=len(data) > 8))
+
+    def _receive_tpdos(self, deadline_ns: int, enc: list[int]) -> bool:
+        """Collect this cycle's TPDOs into enc; False if they were not all in by deadline_ns."""
+        need = self._n_tpdo
+        got = 0
+        bus, profile = self.bus, self.profile
+        while got < need:
+            left = (deadline_ns - time.monotonic_ns()) / 1e9
+            if left <= 0:
+                return False
+            msg = recv_spin(bus, left, self.spin_s)
+            if msg is None:
+                return False
+            cob_id = msg.arbitration_id
+            if cob_id in self.tpdo_ids:
+                axis, sw, pos = profile.decode_tpdo(cob_id, msg.data)
+                if axis is None:
+                    enc[0], enc[1] = pos
+                    words = sw
+                else:
+                    enc[axis] = pos
+                    words = (sw,)
+                for w in words:
+                    if w & CW_FAULT_BIT:
+                        raise CyclicError(f"cycle {self.k}: a drive reports FAULT (statusword 0x{w:04X})")
+                got += 1
+            elif cs.EMCY_BASE < cob_id < cs.EMCY_BASE + 0x80:
+                self.counts["emcy"] += 1
+                code = int.from_bytes(bytes(msg.data[:2]), "little") if len(msg.data) >= 2 else 0
+                log.warning("EMCY from node %d: error code 0x%04X", cob_id - cs.EMCY_BASE, code)
+            elif not cs.HEARTBEAT_BASE <= cob_id < cs.HEARTBEAT_BASE + 0x80:
+                self.counts["unexpected"] += 1
+        return True
+
+    def run_lockstep(self, progress=None, progress_every: int = 2500) -> None:
+        enc = [0, 0]
+        bus, core, rows, sync = self.bus, self.core, self.rows, self._sync
+        Ts = core.Ts
+        timeout_ns = int(self.tpdo_timeout * 1e9)
+        for k in range(self.cycles):
+            if self.stop_requested:
+                break
+            self.k = k
+            t_sync = time.monotonic_ns()
+            bus.send(sync)
+            if not self._receive_tpdos(t_sync + timeout_ns, enc):
+                raise CyclicError(f"cycle {k}: no TPDO from the drives within {self.tpdo_timeout:g} s of SYNC")
+            t0 = time.monotonic_ns()
+            cx, cy = core.step(k, enc[0], enc[1])
+            self._send_rpdo(cx, cy)
+            t1 = time.monotonic_ns()
+            ref = core.ref
+            rows[k] = (k, k * Ts, enc[0], enc[1], cx, cy, core.u[0], core.u[1], ref.xd, ref.yd,
+                       core.eps[0], core.eps[1], core.theta_hat, t_sync, 0, t1 - t0, t1 - t_sync, 0)
+            self.k = k + 1
+            if progress is not None and (k + 1) % progress_every == 0:
+                progress(k + 1)
+
+    def run_realtime(self, clock, progress=None, progress_every: int = 2500) -> None:
+        """SYNC on the deadlines of `clock` (controller_rt.realtime.DeadlineClock)."""
+        enc = [0, 0]
+        bus, core, rows, sync = self.bus, self.core, self.rows, self._sync
+        Ts = core.Ts
+        period_ns = clock.period_ns
+        cmd = (0, 0)
+        clock.start()
+        for k in range(self.cycles):
+            if self.stop_requested:
+                break
+            self.k = k
+            wake = clock.wait()
+            deadline = clock.deadline_ns  # the next SYNC's deadline
+            t_sync = time.monotonic_ns()
+            bus.send(sync)
+            on_time = self._receive_tpdos(t_sync + period_ns - 20_000, enc)
+            t0 = time.monotonic_ns()
+            if on_time:
+                cmd = core.step(k, enc[0], enc[1])
+            else:
+                self.counts["late_tpdo"] += 1
+            self._send_rpdo(*cmd)
+            t1 = time.monotonic_ns()
+            overrun = t1 > deadline
+            if overrun:
+                self.counts["overruns"] += 1
+            ref = core.ref
+            rows[k] = (k, k * Ts, enc[0], enc[1], cmd[0], cmd[1], core.u[0], core.u[1],
+                       ref.xd if ref else 0.0, ref.yd if ref else 0.0, core.eps[0], core.eps[1],
+                       core.theta_hat, t_sync, wake, t1 - t0, t1 - t_sync, overrun)
+            self.k = k + 1
+            if progress is not None and (k + 1) % progress_every == 0:
+                progress(k + 1)
+
+    def record(self) -> np.ndarray:
+        return self.rows[: self.k]

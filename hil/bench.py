@@ -1,0 +1,225 @@
+"""`hil bench`: figures, not pass/fail.
+
+`--lockstep`: lockstep cycles per second over each available transport, beside a raw python-can
+ping-pong on the same transport in the same invocation (the transport's own limit).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import netns
+from .bus import BusConfig, can_interfaces, open_bus, recv_spin
+
+ROOT = Path(__file__).resolve().parents[1]
+PING_ID, PONG_ID = 0x100, 0x101
+
+
+# -- raw ping-pong ---------------------------------------------------------------------------
+def echo(bus_cfg: BusConfig, n: int, timeout: float = 30.0, spin_s: float = 0.0) -> None:
+    import can
+
+    bus = open_bus(bus_cfg, can_filters=[{"can_id": PING_ID, "can_mask": 0x7FF, "extended": False}])
+    try:
+        reply = can.Message(arbitration_id=PONG_ID, data=b"\0" * 8, is_extended_id=False)
+        end = time.monotonic() + timeout
+        done = 0
+        while done < n and time.monotonic() < end:
+            msg = recv_spin(bus, 1.0, spin_s)
+            if msg is not None and msg.arbitration_id == PING_ID:
+                reply.data = msg.data
+                bus.send(reply)
+                done += 1
+    finally:
+        bus.shutdown()
+
+
+def ping(bus_cfg: BusConfig, n: int, warmup: int = 200, spin_s: float = 0.0) -> dict:
+    import can
+
+    bus = open_bus(bus_cfg, can_filters=[{"can_id": PONG_ID, "can_mask": 0x7FF, "extended": False}])
+    try:
+        msg = can.Message(arbitration_id=PING_ID, data=b"\0" * 8, is_extended_id=False)
+        rtt = np.zeros(n)
+        for i in range(n + warmup):
+            t0 = time.perf_counter()
+            msg.data = i.to_bytes(8, "little")
+            bus.send(msg)
+            while True:
+                r = recv_spin(bus, 2.0, spin_s)
+                if r is None:
+                    raise RuntimeError(f"ping-pong: no answer to ping {i} within 2 s")
+                if r.arbitration_id == PONG_ID and bytes(r.data) == bytes(msg.data):
+                    break
+            if i >= warmup:
+                rtt[i - warmup] = time.perf_counter() - t0
+        return {"round_trips_per_s": float(n / rtt.sum()), "rtt_median_us": float(np.median(rtt) * 1e6),
+                "rtt_p99_us": float(np.percentile(rtt, 99) * 1e6)}
+    finally:
+        bus.shutdown()
+
+
+def _sub(argv: list[str], ns: str | None) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen(netns.prefix(ns) + [sys.executable, "-m", "hil.bench", *argv], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def pingpong_processes(bus_cfg: BusConfig, n: int, ns: str | None, spin_s: float = 0.0) -> dict:
+    spec = json.dumps(bus_cfg.to_dict())
+    echo_p = _sub(["_echo", spec, str(n + 200), str(spin_s)], ns)
+    try:
+        time.sleep(0.5)
+        ping_p = _sub(["_ping", spec, str(n), str(spin_s)], ns)
+        out, err = ping_p.communicate(timeout=120)
+        if ping_p.returncode:
+            raise RuntimeError(f"ping-pong over {bus_cfg.spec} failed: {err.strip()}")
+        return json.loads(out)
+    finally:
+        echo_p.kill()
+        echo_p.wait()
+
+
+def pingpong_threads(bus_cfg: BusConfig, n: int) -> dict:
+    t = threading.Thread(target=echo, args=(bus_cfg, n + 200), daemon=True)
+    t.start()
+    time.sleep(0.1)
+    try:
+        return ping(bus_cfg, n)
+    finally:
+        t.join(5)
+
+
+# -- lockstep ---------------------------------------------------------------------------------
+def _rate(controller_rows: np.ndarray) -> float:
+    t = controller_rows["sync_ns"]
+    return float((t.size - 1) / ((t[-1] - t[0]) / 1e9))
+
+
+def lockstep_virtual(cycles: int) -> dict:
+    from controller_rt.controller import ControllerRole
+    from plant_fmu.plant import Plant
+
+    from .config import RunConfig
+
+    cfg = RunConfig(duration=cycles * 0.0002, bus=BusConfig(channel="bench").to_dict()).validate()
+    plant = Plant(cfg, bus=open_bus(BusConfig(**cfg.bus)))
+    plant.open()
+    th = threading.Thread(target=plant.serve, kwargs=dict(timeout=600), daemon=True)
+    th.start()
+    role = ControllerRole(cfg, bus=open_bus(BusConfig(**cfg.bus)))
+    role.own_bus = True
+    try:
+        role.run()
+    finally:
+        plant.stop_requested = True
+        th.join(5)
+        plant.close()
+    return {"cycles_per_s": _rate(role.cyclic.record())}
+
+
+def lockstep_processes(bus_cfg: BusConfig, cycles: int, out: Path, poll_us: int = 0) -> dict:
+    from . import run as hilrun
+    from .config import RunConfig
+
+    cfg = RunConfig(duration=cycles * 0.0002, allow_overload=True, poll_us=poll_us)
+    cfg, busload = hilrun.prepare(cfg, BusConfig(), bus_cfg)
+    hilrun.run(cfg, out, busload)
+    return {"cycles_per_s": _rate(np.load(out / "controller.npy"))}
+
+
+def bench_lockstep(out: Path, cycles: int = 5000, pings: int = 3000, console=None) -> dict:
+    say = console.print if console else print
+    results = {}
+    transports = [("virtual", BusConfig(interface="virtual", channel="bench-pp"), None)]
+    if netns.can_create():
+        transports.append(("udp_multicast", BusConfig.parse("udp_multicast"), "ns"))
+    for name in can_interfaces():
+        transports.append((f"socketcan:{name}", BusConfig.parse(f"socketcan:{name}"), None))
+    for label, bus_cfg, kind in transports:
+        say(f"lockstep bench: {label} ...")
+        if bus_cfg.interface == "virtual":
+            pp = pingpong_threads(bus_cfg, pings)
+            ls = lockstep_virtual(cycles)
+        else:
+            ns = netns.create() if kind == "ns" else None
+            try:
+                pp = pingpong_processes(bus_cfg, pings, ns)
+                # the bench's own receivers poll for 300 µs before they block: so does this one
+                pp_poll = pingpong_processes(bus_cfg, pings, ns, spin_s=300e-6)
+            finally:
+                if ns:
+                    netns.remove(ns)
+            ls = lockstep_processes(bus_cfg, cycles, out / f"lockstep-{bus_cfg.interface}")
+            ls_poll = lockstep_processes(bus_cfg, cycles, out / f"lockstep-{bus_cfg.interface}-poll", poll_us=300)
+            results[label + " (polling 300 µs)"] = {"pingpong": pp_poll, "lockstep": ls_poll,
+                                                    "ratio": ls_poll["cycles_per_s"] / pp_poll["round_trips_per_s"]}
+        results[label] = {"pingpong": pp, "lockstep": ls, "ratio": ls["cycles_per_s"] / pp["round_trips_per_s"]}
+    return results
+
+
+def format_lockstep(results: dict) -> str:
+    lines = ["| transport | ping-pong round trips/s | RTT median µs | lockstep cycles/s | lockstep ÷ ping-pong |",
+             "|---|---|---|---|---|"]
+    for label, r in sorted(results.items()):
+        pp = r["pingpong"]
+        lines.append(f"| {label} | {pp['round_trips_per_s']:.0f} | {pp['rtt_median_us']:.0f} "
+                     f"| {r['lockstep']['cycles_per_s']:.0f} | {r['ratio']:.2f} |")
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--lockstep", action="store_true", help="lockstep cycles/s per transport vs raw ping-pong")
+    p.add_argument("--cycles", type=int, default=5000)
+    p.add_argument("--out", default="results/bench")
+
+
+def run(args) -> int:
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report: dict = {"machine": _machine(), "date": time.strftime("%Y-%m-%d")}
+    md = [f"# hil bench, {report['date']}, {report['machine']}", ""]
+    if args.lockstep:
+        report["lockstep"] = bench_lockstep(out, cycles=args.cycles, console=console)
+        md += ["## Lockstep over each transport", "", format_lockstep(report["lockstep"]), ""]
+    (out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "bench.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
+def _machine() -> str:
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{os.cpu_count()} cores, {model or 'unknown CPU'}"
+
+
+def _main(argv: list[str]) -> int:
+    """Internal entry points for the ping-pong processes."""
+    cmd, spec, n, spin = argv[0], BusConfig(**json.loads(argv[1])), int(argv[2]), float(argv[3])
+    if cmd == "_echo":
+        echo(spec, n, spin_s=spin)
+    elif cmd == "_ping":
+        print(json.dumps(ping(spec, n, spin_s=spin)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))

@@ -1,0 +1,98 @@
+"""What the controller and plant processes share: configuration, signals, status lines, records."""
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError, RunConfig
+
+
+class Terminated(BaseException):
+    """SIGTERM or SIGINT: unwind through the roles' finally blocks, which stop the drives."""
+
+
+def install_signal_handlers() -> None:
+    """The first SIGTERM/SIGINT raises Terminated; later ones are ignored, so that a second
+    signal cannot cut the drives' shutdown short."""
+    fired = []
+
+    def handler(signum, frame):
+        if not fired:
+            fired.append(signum)
+            raise Terminated(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def emit(**event) -> None:
+    """One JSON status line on stdout, read by `hil run`."""
+    sys.stdout.write(json.dumps(event) + "\n")
+    sys.stdout.flush()
+
+
+def setup_logging(role: str) -> None:
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=f"{role}: %(levelname)s %(message)s")
+    logging.getLogger("canopen").setLevel(logging.ERROR)
+
+
+def add_common_arguments(p) -> None:
+    p.add_argument("--config", help="run configuration (JSON), as `hil run` writes it")
+    p.add_argument("--bus", help="python-can bus as INTERFACE[:CHANNEL], e.g. socketcan:vcan0")
+    p.add_argument("--profile", choices=("classical", "fd"))
+    p.add_argument("--nodes", help="node IDs, comma separated (classical: x,y; fd: one)")
+    p.add_argument("--period", type=float, help="control period [s]")
+    p.add_argument("--mode", choices=("lockstep", "realtime"))
+    p.add_argument("--duration", type=float, help="seconds")
+    p.add_argument("--controller", choices=("pid", "arc", "dcarc"))
+    p.add_argument("--contour", choices=("circle", "ellipse"))
+    p.add_argument("--set", type=int, choices=(1, 2, 3), dest="set_number")
+    p.add_argument("--fmu", help="plant FMU path")
+    p.add_argument("--out", help="directory for this role's record")
+
+
+def config_from_args(args) -> RunConfig:
+    from .bus import BusConfig
+
+    data = {}
+    if args.config:
+        try:
+            data = json.loads(Path(args.config).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"{args.config}: cannot read the run configuration: {exc}") from None
+    cfg = RunConfig.from_dict(data) if data else RunConfig()
+    for name, key in (("profile", "profile"), ("period", "period"), ("mode", "mode"),
+                      ("duration", "duration"), ("controller", "controller"), ("contour", "contour"),
+                      ("set_number", "set"), ("fmu", "fmu"), ("out", "out")):
+        value = getattr(args, name, None)
+        if value is not None:
+            setattr(cfg, key, value)
+    if args.nodes:
+        try:
+            cfg.node_ids = [int(n, 0) for n in args.nodes.split(",")]
+        except ValueError:
+            raise ConfigError(f"--nodes: {args.nodes!r} is not a comma-separated list of node IDs") from None
+    if args.bus:
+        keep = {k: v for k, v in cfg.bus.items() if k in ("fd", "bitrate", "data_bitrate")}
+        cfg.bus = BusConfig.parse(args.bus, **keep).to_dict()
+    if not cfg.bus:
+        cfg.bus = BusConfig().to_dict()
+    return cfg.validate()
+
+
+def save_record(out: str | None, name: str, rows: np.ndarray) -> Path | None:
+    """np.save, uncompressed, so that writing it on SIGTERM is quick."""
+    if not out:
+        return None
+    path = Path(out) / f"{name}.npy"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npy")
+    np.save(tmp, rows)
+    tmp.replace(path)
+    return path

@@ -1,0 +1,390 @@
+"""Unit tests of the real-time set-up, the loop clocks and the timing statistics.
+
+Not timing-sensitive: the clocks are driven by a fake clock, except one short real run that only
+prints its figures and checks the mean period (which the deadline arithmetic fixes whatever the
+machine's load). The statistical jitter tests live elsewhere.
+"""
+import ctypes
+import errno
+import gc
+import logging
+import os
+
+import numpy as np
+import pytest
+
+from hil import realtime as rt
+from hil.realtime import DeadlineClock, NaiveClock, SetupStep, format_setup
+from hil import timing
+
+P = 200_000  # 200 µs in ns
+STEP_NAMES = ["sched_fifo", "mlockall", "affinity", "timer_slack", "gc"]
+
+
+class FakeClock:
+    """A monotonic clock in integer ns: every read advances it by `read_ns`, every sleep(s) by
+    s plus `sleep_extra_ns` (the overshoot of a real sleep)."""
+
+    def __init__(self, t=1_000_000_000, read_ns=100, sleep_extra_ns=0):
+        self.t = t
+        self.read_ns = read_ns
+        self.sleep_extra_ns = sleep_extra_ns
+        self.sleeps = 0
+
+    def clock(self):
+        t = self.t
+        self.t += self.read_ns
+        return t
+
+    def sleep(self, s):
+        self.sleeps += 1
+        self.t += int(round(s * 1e9)) + self.sleep_extra_ns
+
+
+# -- setup_realtime -----------------------------------------------------------------------------
+
+@pytest.fixture
+def restore_rt():
+    yield
+    rt.restore()
+    gc.enable()
+
+
+def test_setup_one_step_per_feature_never_raises(restore_rt):
+    steps = rt.setup_realtime(priority=10, cpu=0, lock_memory=True, freeze_gc=True)
+    assert [s.name for s in steps] == STEP_NAMES
+    assert all(isinstance(s, SetupStep) and isinstance(s.detail, str) for s in steps)
+    gc_step = steps[-1]
+    assert gc_step.ok and not gc.isenabled()
+    rt.restore()
+    assert gc.isenabled()
+    print()
+    print(format_setup(steps))
+
+
+def test_setup_not_requested_steps():
+    steps = rt.setup_realtime(priority=None, cpu=None, lock_memory=False, freeze_gc=False)
+    try:
+        assert [s.name for s in steps] == STEP_NAMES
+        by = {s.name: s for s in steps}
+        for name in ("sched_fifo", "mlockall", "affinity", "gc"):
+            assert by[name].ok and by[name].detail.startswith("not requested")
+        assert gc.isenabled()
+    finally:
+        rt.restore()
+
+
+def test_setup_refused_steps_warn(monkeypatch, caplog, restore_rt):
+    def refuse(*a, **k):
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    class FakeLibc:
+        def mlockall(self, flags):
+            ctypes.set_errno(errno.ENOMEM)
+            return -1
+
+        def prctl(self, option, *args):
+            ctypes.set_errno(errno.EINVAL)
+            return -1
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    monkeypatch.setattr(rt, "_libc", lambda: FakeLibc())
+    with caplog.at_level(logging.WARNING, logger="hil.realtime"):
+        steps = rt.setup_realtime(priority=80, cpu=1)
+    assert [s.name for s in steps] == STEP_NAMES
+    by = {s.name: s for s in steps}
+    for name in ("sched_fifo", "mlockall", "affinity", "timer_slack"):
+        assert not by[name].ok, name
+    assert "PermissionError" in by["sched_fifo"].detail
+    assert "ENOMEM" in by["mlockall"].detail
+    assert "EINVAL" in by["timer_slack"].detail
+    assert by["gc"].ok
+    warned = [r for r in caplog.records if r.name == "hil.realtime" and r.levelno == logging.WARNING]
+    assert len(warned) == 4
+    report = format_setup(steps)
+    assert "4 of 5 steps REFUSED" in report and report.count("[WARN]") == 4
+
+
+def test_setup_libc_missing(monkeypatch, restore_rt):
+    def boom():
+        raise OSError("no libc")
+
+    monkeypatch.setattr(rt, "_libc", boom)
+    steps = rt.setup_realtime(priority=None, freeze_gc=False)
+    by = {s.name: s for s in steps}
+    assert not by["mlockall"].ok and not by["timer_slack"].ok
+    assert "no libc" in by["mlockall"].detail
+
+
+def test_realtime_context_manager_restores_gc():
+    assert gc.isenabled()
+    with rt.realtime(priority=None, lock_memory=False) as steps:
+        assert len(steps) == 5
+        assert not gc.isenabled()
+    assert gc.isenabled()
+
+
+# -- DeadlineClock ------------------------------------------------------------------------------
+
+def test_deadlines_exact_on_grid_10000_ticks():
+    fc = FakeClock(read_ns=137, sleep_extra_ns=23_000)
+    c = DeadlineClock(200e-6, clock_ns=fc.clock, sleep=fc.sleep)
+    t0 = c.start(t0_ns=5_000_000_017)
+    deadlines = []
+    lat = []
+    for _ in range(10_000):
+        deadlines.append(c.deadline_ns)
+        lat.append(c.wait())
+    d = np.array(deadlines, dtype=np.int64)
+    assert d.dtype == np.int64 and isinstance(deadlines[0], int)
+    assert np.array_equal(d, t0 + np.arange(10_000, dtype=np.int64) * P)
+    assert c.k == 10_000 and c.deadline_ns == t0 + 10_000 * P
+    assert c.overruns == 0 and c.skipped == 0
+    assert min(lat) >= 0 and max(lat) < 1_000  # slept to 60 µs before, then spun in 137 ns reads
+    assert fc.sleeps == 10_000
+
+
+def test_deadline_clock_default_start_is_one_period_ahead():
+    fc = FakeClock(t=10_000, read_ns=0)
+    c = DeadlineClock(200e-6, clock_ns=fc.clock, sleep=fc.sleep)
+    assert c.start() == 10_000 + P
+    with pytest.raises(RuntimeError):
+        DeadlineClock(1e-3).wait()
+
+
+def test_overrun_skips_ahead_on_grid_exact_jump():
+    fc = FakeClock(read_ns=0)  # a frozen clock: spin_ns=0 so wait() never spins on it
+    c = DeadlineClock(200e-6, spin_ns=0, clock_ns=fc.clock, sleep=fc.sleep)
+    t0 = c.start(t0_ns=fc.t + P)
+    for _ in range(3):
+        assert c.wait() == 0  # exact fake clock: wakes right on the deadline
+    assert c.served_k == 2 and fc.t == t0 + 2 * P
+    fc.t += 5 * P  # the work of tick 2 took exactly 5 periods: now == deadline of tick 7
+    lateness = c.wait()
+    assert c.overruns == 1 and c.skipped == 4  # ticks 3..6 never served
+    assert c.served_k == 7 and lateness == 0
+    assert c.k == 8 and c.deadline_ns == t0 + 8 * P
+    assert c.wait() == 0 and c.served_k == 8 and c.overruns == 1  # back to normal
+
+
+def test_overrun_skips_ahead_on_grid_jump_past_deadline():
+    fc = FakeClock(read_ns=100)
+    c = DeadlineClock(200e-6, clock_ns=fc.clock, sleep=fc.sleep)
+    t0 = c.start(t0_ns=fc.t + P)
+    c.wait()
+    assert c.served_k == 0
+    fc.t += 5 * P  # now a little past tick 5's deadline: tick 5 is in the past too
+    lateness = c.wait()
+    assert c.overruns == 1 and c.skipped == 5  # ticks 1..5
+    assert c.served_k == 6 and 0 <= lateness < 1_000
+    assert c.deadline_ns == t0 + 7 * P and (c.deadline_ns - t0) % P == 0
+
+
+def test_late_by_less_than_a_period_is_served_not_skipped():
+    fc = FakeClock(read_ns=0)  # a frozen clock: spin_ns=0 so wait() never spins on it
+    c = DeadlineClock(200e-6, spin_ns=0, clock_ns=fc.clock, sleep=fc.sleep)
+    t0 = c.start(t0_ns=fc.t + P)
+    c.wait()
+    fc.t += P + 150_000  # tick 1 passed 150 µs ago
+    assert c.wait() == 150_000
+    assert c.served_k == 1 and c.overruns == 0 and c.skipped == 0
+    assert c.deadline_ns == t0 + 2 * P
+
+
+def test_naive_clock_drifts_deadline_clock_does_not():
+    n = 2_000
+    fn = FakeClock(read_ns=100, sleep_extra_ns=50_000)  # each sleep(period) takes period + 50 µs
+    naive = NaiveClock(200e-6, clock_ns=fn.clock, sleep=fn.sleep)
+    naive.start()
+    lat_n = np.array([lat for _, lat in naive.ticks(n)], dtype=np.float64)
+
+    fd = FakeClock(read_ns=100, sleep_extra_ns=50_000)
+    dc = DeadlineClock(200e-6, clock_ns=fd.clock, sleep=fd.sleep)
+    dc.start()
+    lat_d = np.array([lat for _, lat in dc.ticks(n)], dtype=np.float64)
+
+    # naive: lateness grows linearly, ~50 µs per tick
+    slope, _ = np.polyfit(np.arange(n), lat_n, 1)
+    assert 49_000 < slope < 51_000
+    assert lat_n[0] < 60_000 and lat_n[-1] > 90_000_000  # ~100 ms behind after 2000 ticks
+    assert naive.overruns == 0  # it does not even know
+    # deadline clock: bounded (the 50 µs overshoot is inside the 60 µs spin margin)
+    assert lat_d.max() < 1_000 and dc.overruns == 0
+
+
+def test_ticks_generator_indices_and_skips():
+    fc = FakeClock(read_ns=0)  # a frozen clock: spin_ns=0 so wait() never spins on it
+    c = DeadlineClock(200e-6, spin_ns=0, clock_ns=fc.clock, sleep=fc.sleep)
+    c.start(t0_ns=fc.t + P)
+    seen = []
+    for k, lat in c.ticks(20):
+        seen.append(k)
+        if k == 4:
+            fc.t += 3 * P  # overrun during tick 4 -> tick 7 next, 5 and 6 skipped
+    assert seen == [0, 1, 2, 3, 4] + list(range(7, 20))
+    assert c.skipped == 2 and c.overruns == 1 and c.k == 20
+
+
+def test_ticks_starts_clock_and_continues():
+    fc = FakeClock(read_ns=10)
+    c = NaiveClock(200e-6, clock_ns=fc.clock, sleep=fc.sleep)
+    assert [k for k, _ in c.ticks(3)] == [0, 1, 2]
+    assert [k for k, _ in c.ticks(2)] == [3, 4]
+
+
+# -- timing_summary -----------------------------------------------------------------------------
+
+def test_timing_summary_alternating_periods():
+    periods = np.tile([190_000, 210_000], 500)
+    sync = np.concatenate([[0], np.cumsum(periods)])
+    wake = np.arange(1001) * 1000  # 0 .. 1000 µs
+    s = timing.timing_summary(sync, wake, 200e-6, compute_ns=np.full(1001, 7_000),
+                              deadline_misses=3, overruns=1)
+    assert set(s) == {"cycles", "period_mean_us", "period_std_us", "jitter_p50_us",
+                      "jitter_p99_us", "jitter_p999_us", "jitter_max_us", "wake_p50_us",
+                      "wake_p99_us", "wake_max_us", "deadline_misses", "overruns",
+                      "compute_p99_us"}
+    assert s["cycles"] == 1001
+    assert s["period_mean_us"] == pytest.approx(200.0)
+    assert s["period_std_us"] == pytest.approx(10.0)
+    for k in ("jitter_p50_us", "jitter_p99_us", "jitter_p999_us", "jitter_max_us"):
+        assert s[k] == pytest.approx(10.0)
+    assert s["wake_p50_us"] == pytest.approx(500.0)
+    assert s["wake_p99_us"] == pytest.approx(990.0)
+    assert s["wake_max_us"] == pytest.approx(1000.0)
+    assert s["compute_p99_us"] == pytest.approx(7.0)
+    assert s["deadline_misses"] == 3 and s["overruns"] == 1
+
+
+def test_timing_summary_linear_percentiles_and_no_compute():
+    # periods 200, 201, ..., 299 µs: jitter 0..99 µs -> linear p50 = 49.5, p99 = 98.01
+    periods = 200_000 + np.arange(100) * 1000
+    sync = np.concatenate([[0], np.cumsum(periods)])
+    s = timing.timing_summary(sync, [0, 1000], 200e-6)
+    assert s["jitter_p50_us"] == pytest.approx(49.5)
+    assert s["jitter_p99_us"] == pytest.approx(98.01)
+    assert s["jitter_max_us"] == pytest.approx(99.0)
+    assert s["compute_p99_us"] is None
+    assert s["wake_p50_us"] == pytest.approx(0.5)
+
+
+def test_histogram_helper():
+    edges, counts = timing.histogram([1, 2, 2, 3], bins=[0, 1.5, 2.5, 3.5])
+    assert list(counts) == [1, 2, 1] and len(edges) == 4
+
+
+# -- cyclictest ---------------------------------------------------------------------------------
+
+# `cyclictest -m -p 80 -i 200 -l 300 -h 40 -q` captured on the dev VM (zero buckets 0..10 and
+# 26/29/31..39 trimmed where the parser must cope with gaps).
+CYCLICTEST_SAMPLE = """\
+# /dev/cpu_dma_latency set to 0us
+# Histogram
+000000 000000
+000010 000000
+000011 000001
+000012 000037
+000013 000082
+000014 000020
+000015 000012
+000016 000035
+000017 000012
+000018 000008
+000019 000012
+000020 000007
+000021 000014
+000022 000017
+000023 000012
+000024 000012
+000025 000008
+000026 000000
+000027 000003
+000028 000004
+000029 000000
+000030 000002
+000039 000000
+# Total: 000000298
+# Min Latencies: 00011
+# Avg Latencies: 00016
+# Max Latencies: 00060
+# Histogram Overflows: 00002
+# Histogram Overflow at cycle number:
+# Thread 0: 00031 00268
+"""
+
+
+def test_parse_cyclictest_histogram():
+    r = timing.parse_cyclictest_histogram(CYCLICTEST_SAMPLE)
+    assert r["count"] == 300 and r["overflows"] == 2 and r["threads"] == 1
+    assert r["histmax_us"] == 40
+    assert r["p50_us"] == 15.0  # 150th of 300: cumulative 140 at 14 µs, 152 at 15 µs
+    assert r["p99_us"] == 30.0  # 297th: cumulative 296 at 28 µs, 298 at 30 µs
+    assert r["p999_us"] == 40.0 and r["censored"] == ["p999_us"]  # 300th is an overflow
+    assert r["max_us"] == 60.0 and r["min_us"] == 11.0 and r["avg_us"] == 16.0
+
+
+def test_parse_cyclictest_two_threads():
+    text = "000000 000001 000002\n000001 000003 000000\n" \
+           "# Min Latencies: 00000 00000\n# Avg Latencies: 00001 00000\n" \
+           "# Max Latencies: 00001 00000\n# Histogram Overflows: 00000 00000\n"
+    r = timing.parse_cyclictest_histogram(text)
+    assert r["threads"] == 2 and r["count"] == 6 and r["p50_us"] == 0.0 and r["max_us"] == 1.0
+
+
+def test_parse_cyclictest_rejects_garbage():
+    with pytest.raises(ValueError):
+        timing.parse_cyclictest_histogram("# nothing here\n")
+
+
+def test_wake_percentiles_like_for_like_and_ratios():
+    # rebuild the sample's histogram as nanosecond latencies and push them through our path
+    r = timing.parse_cyclictest_histogram(CYCLICTEST_SAMPLE)
+    counts = {11: 1, 12: 37, 13: 82, 14: 20, 15: 12, 16: 35, 17: 12, 18: 8, 19: 12, 20: 7,
+              21: 14, 22: 17, 23: 12, 24: 12, 25: 8, 27: 3, 28: 4, 30: 2}
+    wake = [us * 1000 + 999 for us, c in counts.items() for _ in range(c)] + [45_000, 60_000]
+    ours = timing.wake_percentiles(wake, histmax_us=40)
+    for k in ("p50_us", "p99_us", "p999_us", "count", "overflows"):
+        assert ours[k] == r[k], k
+    assert ours["max_us"] == 60.0
+    assert timing.wake_percentiles(wake)["p999_us"] == 60.0  # no histogram limit: not censored
+    q = timing.ratios(ours, r)
+    assert q["p50_us"] == 1.0 and q["p99_us"] == 1.0 and q["max_us"] == 1.0
+    assert timing.ratios({"p50_us": 3.0}, {"p50_us": 0.0})["p50_us"] is None
+
+
+def test_run_cyclictest_missing(monkeypatch):
+    monkeypatch.setattr(timing.shutil, "which", lambda name: None)
+    with pytest.raises(timing.CyclictestMissing, match="apt-get install rt-tests"):
+        timing.run_cyclictest(loops=10)
+
+
+# -- one short real run -------------------------------------------------------------------------
+
+def test_real_deadline_clock_2000_ticks():
+    """Reports the figures of a real 2,000-tick run at 200 µs and checks only sanity.
+
+    The mean period is the least-squares slope of the wake times over the tick index: with
+    absolute deadlines it is the nominal period whatever the load (lateness does not accumulate,
+    and one late tick barely moves a fitted slope). Nothing else is asserted: the machine is
+    shared and noisy.
+    """
+    c = DeadlineClock(200e-6)
+    c.start()
+    ks, wakes, lats = [], [], []
+    for k, lat in c.ticks(2_000):
+        ks.append(k)
+        wakes.append(c.last_wake_ns)
+        lats.append(lat)
+    ks = np.array(ks)
+    wakes = np.array(wakes, dtype=np.int64)
+    slope_ns = np.polyfit(ks, (wakes - wakes[0]).astype(np.float64), 1)[0]
+    s = timing.timing_summary(wakes, lats, 200e-6, overruns=c.overruns)
+    w = timing.wake_percentiles(lats)
+    print(f"\nDeadlineClock 2000 ticks @200 µs (no SCHED_FIFO, noisy shared VM): "
+          f"fitted period {slope_ns / 1e3:.3f} µs, mean period {s['period_mean_us']:.3f} µs, "
+          f"wake p50 {s['wake_p50_us']:.1f} p99 {s['wake_p99_us']:.1f} "
+          f"p99.9 {w['p999_us']:.0f} max {s['wake_max_us']:.1f} µs, "
+          f"overruns {c.overruns} skipped {c.skipped}")
+    assert min(lats) >= 0
+    assert abs(slope_ns - 200_000) < 0.01 * 200_000
