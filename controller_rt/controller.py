@@ -6,6 +6,7 @@ import logging
 from hil import canopen_schedule as cs
 from hil.bus import BusConfig, open_bus
 from hil.config import RunConfig
+from hil.role import Telemetry
 
 from .core import ControllerCore
 from .cyclic import CyclicMaster
@@ -26,15 +27,20 @@ class ControllerRole:
         self.master = DriveMaster(self.bus, self.profile, cfg.period, heartbeat_ms=cfg.heartbeat_ms,
                                   consumer_timeout_ms=cfg.consumer_timeout_ms)
         self.core = ControllerCore(cfg.controller, cfg.contour, cfg.period)
-        self.cyclic = CyclicMaster(self.bus, self.profile, self.core, cfg.cycles, spin_s=cfg.poll_us * 1e-6)
+        self.telemetry = Telemetry(cfg, "controller")
+        self.cyclic = CyclicMaster(self.bus, self.profile, self.core, cfg.cycles, spin_s=cfg.poll_us * 1e-6,
+                                   publish=self.telemetry.push)
         self.setup_report = ""
 
     def run(self, progress=None, on_enabled=None) -> None:
         cfg, bus = self.cfg, self.bus
         clean = booted = False
+        tel = self.telemetry
         try:
+            tel.event("boot", nodes=list(self.profile.node_ids), bus=cfg.bus.get("interface"))
             self.master.boot(cfg.boot_timeout)
             booted = True
+            tel.event("state", state="OPERATION ENABLED", nodes=list(self.profile.node_ids))
             if on_enabled:
                 on_enabled()
             bus.set_filters(cs.controller_can_filters(self.profile))
@@ -47,11 +53,19 @@ class ControllerRole:
             else:
                 self.cyclic.run_lockstep(progress=progress)
             clean = True
+        except Exception as exc:
+            tel.event("fault", error=str(exc))
+            raise
         finally:
             if booted or not clean:
                 try:
                     self.master.shutdown(verify=clean)
                 except Exception as exc:  # the drives may be gone already
                     log.warning("shutdown: %s", exc)
+            try:
+                tel.event("end", cycles=self.cyclic.k, clean=clean, counts=self.cyclic.counts)
+                self.telemetry_stats = tel.close()
+            except Exception as exc:  # telemetry must never keep the drives enabled
+                log.warning("telemetry: %s", exc)
             if self.own_bus:
                 self.bus.shutdown()

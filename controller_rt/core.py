@@ -22,21 +22,27 @@ class ControllerCore:
         self.resolution = encoder_resolution
         self.state = self.law.initial_state(self.law.gains)
         self._prev = None  # previous (x, y); None before the first sample
+        self._k_prev = None
         # Telemetry of the last cycle, read by whoever records it.
         self.u = (0.0, 0.0)  # commanded volts after DAC quantisation
         self.eps = (0.0, 0.0)  # (eps_c, eps_t) [m]
         self.ref = None
 
     def step(self, k: int, enc_x: int, enc_y: int) -> tuple[int, int]:
-        """Cycle k: counts sampled at t_k = k Ts in, torque codes out."""
+        """Cycle k: counts sampled at t_k = k Ts in, torque codes out.
+
+        A real-time loop that had to skip ticks calls with a k that jumps; the difference and the
+        integrations then span the ticks actually elapsed."""
         Ts = self.Ts
+        dt = Ts if self._k_prev is None or k - self._k_prev == 1 else (k - self._k_prev) * Ts
+        self._k_prev = k
         x = enc_x * self.resolution
         y = enc_y * self.resolution
         px, py = self._prev if self._prev is not None else (x, y)
-        vx, vy = (x - px) / Ts, (y - py) / Ts  # as on the real machine: difference of two positions
+        vx, vy = (x - px) / dt, (y - py) / dt  # as on the real machine: difference of two positions
         self._prev = (x, y)
         ref = self.contour.sample(k * Ts)
-        u_x, u_y, self.state, err = self.law.step(self.law.gains, self.state, x, y, vx, vy, ref, Ts)
+        u_x, u_y, self.state, err = self.law.step(self.law.gains, self.state, x, y, vx, vy, ref, dt)
         cx, cy = volts_to_torque(u_x), volts_to_torque(u_y)
         self.u = (torque_to_volts(cx), torque_to_volts(cy))
         self.eps = (err.eps_c, err.eps_t)

@@ -31,7 +31,7 @@ class CyclicError(RuntimeError):
 
 class CyclicMaster:
     def __init__(self, bus: can.BusABC, profile, core: ControllerCore, cycles: int,
-                 tpdo_timeout: float = 2.0, spin_s: float = 0.0):
+                 tpdo_timeout: float = 2.0, spin_s: float = 0.0, publish=None):
         self.bus = bus
         self.profile = profile
         self.core = core
@@ -45,12 +45,20 @@ class CyclicMaster:
         self.tpdo_ids = set(profile.tpdo_cob_ids)
         self._sync = can.Message(arbitration_id=cs.SYNC, data=b"", is_extended_id=False)
         self._n_tpdo = len(profile.tpdo_cob_ids)
+        self._rpdo_msgs: dict[int, can.Message] = {}
+        self.publish = publish  # telemetry push(row), never blocking; None for no telemetry
         self.stop_requested = False
 
     def _send_rpdo(self, cx: int, cy: int) -> None:
+        send, msgs = self.bus.send, self._rpdo_msgs
         for cob_id, data in self.profile.encode_rpdo(CW_ENABLE_OPERATION, cx, cy):
-            self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False,
-                                      is_fd=len(data) > 8, bitrate_switch=len(data) > 8))
+            msg = msgs.get(cob_id)
+            if msg is None:  # built once per COB-ID, then only its data changes
+                msg = msgs[cob_id] = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False,
+                                                 is_fd=len(data) > 8, bitrate_switch=len(data) > 8)
+            else:
+                msg.data = data
+            send(msg)
 
     def _receive_tpdos(self, deadline_ns: int, enc: list[int]) -> bool:
         """Collect this cycle's TPDOs into enc; False if they were not all in by deadline_ns."""
@@ -87,7 +95,7 @@ class CyclicMaster:
 
     def run_lockstep(self, progress=None, progress_every: int = 2500) -> None:
         enc = [0, 0]
-        bus, core, rows, sync = self.bus, self.core, self.rows, self._sync
+        bus, core, rows, sync, publish = self.bus, self.core, self.rows, self._sync, self.publish
         Ts = core.Ts
         timeout_ns = int(self.tpdo_timeout * 1e9)
         for k in range(self.cycles):
@@ -103,25 +111,33 @@ class CyclicMaster:
             self._send_rpdo(cx, cy)
             t1 = time.monotonic_ns()
             ref = core.ref
-            rows[k] = (k, k * Ts, enc[0], enc[1], cx, cy, core.u[0], core.u[1], ref.xd, ref.yd,
-                       core.eps[0], core.eps[1], core.theta_hat, t_sync, 0, t1 - t0, t1 - t_sync, 0)
+            row = (k, k * Ts, enc[0], enc[1], cx, cy, core.u[0], core.u[1], ref.xd, ref.yd,
+                   core.eps[0], core.eps[1], core.theta_hat, t_sync, 0, t1 - t0, t1 - t_sync, 0)
+            rows[k] = row
+            if publish is not None:
+                publish(row)
             self.k = k + 1
             if progress is not None and (k + 1) % progress_every == 0:
                 progress(k + 1)
 
     def run_realtime(self, clock, progress=None, progress_every: int = 2500) -> None:
-        """SYNC on the deadlines of `clock` (controller_rt.realtime.DeadlineClock)."""
+        """SYNC on the deadlines of `clock` (hil.realtime.DeadlineClock): the SYNC of tick k is due
+        at t0 + k Ts. Ticks the clock had to skip after a stall are skipped, not caught up in a burst."""
         enc = [0, 0]
-        bus, core, rows, sync = self.bus, self.core, self.rows, self._sync
+        bus, core, rows, sync, publish = self.bus, self.core, self.rows, self._sync, self.publish
         Ts = core.Ts
         period_ns = clock.period_ns
         cmd = (0, 0)
         clock.start()
-        for k in range(self.cycles):
+        n_ticks = self.cycles
+        i = 0
+        while i < rows.size:
             if self.stop_requested:
                 break
-            self.k = k
             wake = clock.wait()
+            k = clock.served_k
+            if k >= n_ticks:
+                break
             deadline = clock.deadline_ns  # the next SYNC's deadline
             t_sync = time.monotonic_ns()
             bus.send(sync)
@@ -137,12 +153,18 @@ class CyclicMaster:
             if overrun:
                 self.counts["overruns"] += 1
             ref = core.ref
-            rows[k] = (k, k * Ts, enc[0], enc[1], cmd[0], cmd[1], core.u[0], core.u[1],
-                       ref.xd if ref else 0.0, ref.yd if ref else 0.0, core.eps[0], core.eps[1],
-                       core.theta_hat, t_sync, wake, t1 - t0, t1 - t_sync, overrun)
-            self.k = k + 1
-            if progress is not None and (k + 1) % progress_every == 0:
-                progress(k + 1)
+            row = (k, k * Ts, enc[0], enc[1], cmd[0], cmd[1], core.u[0], core.u[1],
+                   ref.xd if ref else 0.0, ref.yd if ref else 0.0, core.eps[0], core.eps[1],
+                   core.theta_hat, t_sync, wake, t1 - t0, t1 - t_sync, overrun)
+            rows[i] = row
+            if publish is not None:
+                publish(row)
+            i += 1
+            self.k = i
+            if progress is not None and i % progress_every == 0:
+                progress(k)
+        self.counts["skipped_ticks"] = clock.skipped
+        self.counts["clock_overruns"] = clock.overruns
 
     def record(self) -> np.ndarray:
         return self.rows[: self.k]

@@ -98,6 +98,7 @@ def cmd_run(args) -> int:
 
     cfg = _config(args)
     cfg.mode, cfg.profile, cfg.allow_overload = args.mode, args.profile, args.allow_overload
+    cfg.telemetry_hub = None if args.no_telemetry else args.telemetry
     if args.nodes:
         try:
             cfg.node_ids = [int(n, 0) for n in args.nodes.split(",")]
@@ -145,6 +146,24 @@ def cmd_decode(args) -> int:
     return decode.run(args)
 
 
+def cmd_logger(args) -> int:
+    from . import logger
+
+    return logger.run(args)
+
+
+def cmd_report(args) -> int:
+    from . import report
+
+    return report.run(args)
+
+
+def cmd_monitor(args) -> int:
+    from . import monitor
+
+    return monitor.run(args)
+
+
 def cmd_build_fmu(args) -> int:
     from plant_fmu import build
 
@@ -182,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data-bitrate", type=int, default=8_000_000, help="physical CAN FD data bitrate")
     p.add_argument("--allow-overload", action="store_true",
                    help="run a schedule that does not fit the physical bitrate (vcan experiments)")
+    p.add_argument("--telemetry", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
+                   help="the Zenoh hub the logger hosts (loopback; default tcp/127.0.0.1:7447)")
+    p.add_argument("--no-telemetry", action="store_true", help="no logger: indexes from the roles' records")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("bench", help="benchmarks: figures, not pass/fail")
@@ -201,6 +223,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     decode.add_arguments(p)
     p.set_defaults(func=cmd_decode)
+
+    for name, module, func, text in (
+            ("logger", "logger", cmd_logger, "record a run's telemetry to MCAP, then indexes.json and report.md"),
+            ("report", "report", cmd_report, "recompute indexes.json, report.md and plots from a recording"),
+            ("monitor", "monitor", cmd_monitor, "live terminal view of the current or a named run")):
+        p = sub.add_parser(name, help=text)
+        import importlib
+
+        importlib.import_module(f"hil.{module}").add_arguments(p)
+        p.set_defaults(func=func)
 
     p = sub.add_parser("build-fmu", help="build the gantry FMUs (FMI 2.0 and 3.0) into the cache")
     from plant_fmu import build

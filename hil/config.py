@@ -68,6 +68,11 @@ class RunConfig:
     heartbeat_ms: int = 100
     consumer_timeout_ms: int = 1000
     boot_timeout: float = 10.0
+    run_id: str | None = None
+    # The Zenoh hub `hil run` hosts in its logger (None: no telemetry), and the endpoints the
+    # roles connect to (set by `hil run`); see hil.telemetry. Loopback only.
+    telemetry_hub: str | None = "tcp/127.0.0.1:7447"
+    telemetry_connect: list[str] | None = None
     # Receivers poll for this long before they block (µs). Waking a blocked process costs 35-50 µs
     # here; polling wins only where a core is free for each spinning process.
     poll_us: int = 0

@@ -64,16 +64,15 @@ PLANT_DTYPE = np.dtype([
 
 
 def merge_roles(controller: np.ndarray, plant: np.ndarray) -> np.ndarray:
-    """CYCLE_DTYPE rows for the cycles both roles recorded."""
+    """CYCLE_DTYPE rows for the cycles both roles recorded, joined by SYNC order.
+
+    The i-th SYNC the controller sent is the i-th the plant saw; `k` is the controller's tick
+    index, which skips where a real-time loop had to drop ticks."""
     n = min(controller.size, plant.size)
     c, p = controller[:n], plant[:n]
-    if n and not np.array_equal(c["k"], p["k"]):
-        raise ValueError("controller and plant records disagree on the cycle numbers")
     out = np.zeros(n, CYCLE_DTYPE)
     for name in CYCLE_DTYPE.names:
-        src = c if name in CONTROLLER_DTYPE.names and name not in ("t",) else p
-        if name in ("enc_x", "enc_y"):
-            src = c  # what the controller received is what counts
-        out[name] = src[name] if name in src.dtype.names else 0
-    out["t"] = c["t"]
+        # the controller's view (k, t, counts received, commands) wins; the plant adds the truth
+        src = c if name in CONTROLLER_DTYPE.names else p
+        out[name] = src[name]
     return out

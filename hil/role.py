@@ -96,3 +96,38 @@ def save_record(out: str | None, name: str, rows: np.ndarray) -> Path | None:
     np.save(tmp, rows)
     tmp.replace(path)
     return path
+
+
+class Telemetry:
+    """A role's telemetry publisher, or a stand-in that does nothing when the run has none."""
+
+    def __init__(self, cfg: RunConfig, role: str):
+        self.pub = None
+        self._session = None
+        if cfg.telemetry_connect and cfg.run_id:
+            from . import telemetry as tm
+
+            self._session = tm.open_session("client", list(cfg.telemetry_connect))
+            self.pub = tm.Publisher(self._session, cfg.run_id, role)
+            if role == "controller":
+                self.pub.serve_info(cfg.to_dict())
+
+    @property
+    def push(self):
+        """The hot-path push, or None: callers test it once, outside their loop."""
+        return self.pub.push if self.pub is not None else None
+
+    def event(self, kind: str, **fields) -> None:
+        if self.pub is not None:
+            self.pub.event(kind, **fields)
+
+    def close(self) -> dict:
+        stats = {}
+        if self.pub is not None:
+            stats = self.pub.stats()
+            self.pub.close()
+            self.pub = None
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+        return stats

@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 POLL_S = 0.005
 TERM_GRACE_S = 0.08  # SIGTERM, then SIGKILL: the survivors are gone within 100 ms of a death
 READY_TIMEOUT_S = 60.0
+LOGGER_GRACE_S = 30.0  # to drain, close the recording and write the report
 
 
 class RunError(RuntimeError):
@@ -129,43 +130,79 @@ def prepare(cfg: RunConfig, physical: BusConfig, bus: BusConfig | None):
     return cfg, {"total_us": budget.total_us, "load": budget.load, "fits": budget.fits}
 
 
+def make_run_id(cfg: RunConfig) -> str:
+    return f"{time.strftime('%Y%m%d-%H%M%S')}-{cfg.controller}-{cfg.contour}-{cfg.set}-{os.getpid() % 10000}"
+
+
 def run(cfg: RunConfig, out: Path, busload: dict | None = None, progress=None, on_start=None) -> dict:
     """Run one case over the bus; returns indexes. Raises RunError naming a process that died."""
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("controller.npy", "plant.npy"):
+    for stale in ("controller.npy", "plant.npy", "indexes.json", "recording.mcap"):
         (out / stale).unlink(missing_ok=True)
     cfg.out = str(out)
-    config_path = out / "config.json"
-    data = cfg.to_dict()
-    config_path.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    cfg.run_id = cfg.run_id or make_run_id(cfg)
     ns = None
     roles: list[Role] = []
+    logger = None
     failure = None
+    config_path = out / "config.json"
     try:
         if cfg.bus["interface"] == "udp_multicast":
             ns = netns.create()
+        if cfg.telemetry_hub:
+            from . import telemetry as tm
+
+            unix = tm.unix_endpoint(cfg.run_id)
+            # a namespaced role reaches the hub in the host's namespace through the unix socket
+            cfg.telemetry_connect = [unix] if ns else [cfg.telemetry_hub]
+        config_path.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
         prefix = netns.prefix(ns)
         py = [sys.executable, "-m"]
+        if cfg.telemetry_hub:
+            logger = _start("logger", py + ["hil.logger", "--run", cfg.run_id, "--out", str(out), "--listen",
+                                            cfg.telemetry_hub, unix, "--config", str(config_path)], out)
+            _wait_for(logger, "ready", READY_TIMEOUT_S)
         plant = _start("plant", prefix + py + ["plant_fmu", "--config", str(config_path)], out)
         roles.append(plant)
         _wait_for(plant, "ready", READY_TIMEOUT_S)
         controller = _start("controller", prefix + py + ["controller_rt", "--config", str(config_path)], out)
         roles.append(controller)
         if on_start:
-            on_start({r.name: r.proc for r in roles})
-        failure = _supervise(plant, controller, progress)
+            on_start({r.name: r.proc for r in roles + ([logger] if logger else [])})
+        failure = _supervise(plant, controller, progress, logger)
     except KeyboardInterrupt:
         failure = "interrupted (Ctrl-C)"
     except RunError as exc:
         failure = str(exc)
     finally:
         _stop(roles)
+        if logger is not None:
+            failure = _finish_logger(logger, failure) or failure
+            from . import telemetry as tm
+
+            tm.remove_unix_socket(tm.unix_endpoint(cfg.run_id))  # a killed logger leaves it behind
         if ns:
             netns.remove(ns)
     indexes = _collect(cfg, out, busload)
     if failure:
         raise RunError(failure + (f" (the {indexes['cycles']} completed cycles are in {out})" if indexes else ""))
     return indexes
+
+
+def _finish_logger(logger: Role, failure: str | None) -> str | None:
+    """The logger ends by itself once the roles' end events are in; on a failure it gets SIGTERM.
+    Either way it closes the recording and writes the report. Returns a failure of its own."""
+    if failure and logger.proc.poll() is None:
+        logger.proc.send_signal(signal.SIGTERM)
+    try:
+        logger.proc.wait(timeout=LOGGER_GRACE_S)
+    except subprocess.TimeoutExpired:
+        logger.proc.kill()
+        logger.proc.wait(5)
+        return f"logger did not finish within {LOGGER_GRACE_S:g} s of the end of the run"
+    if logger.proc.returncode != 0 and not failure:
+        return _describe_exit(logger)
+    return None
 
 
 def _wait_for(role: Role, event: str, timeout: float) -> dict:
@@ -182,8 +219,10 @@ def _wait_for(role: Role, event: str, timeout: float) -> dict:
     raise RunError(f"{role.name} did not report {event!r} within {timeout:g} s")
 
 
-def _supervise(plant: Role, controller: Role, progress) -> str | None:
+def _supervise(plant: Role, controller: Role, progress, logger: Role | None = None) -> str | None:
     while True:
+        if logger is not None and logger.proc.poll() is not None:
+            return _describe_exit(logger, " during the run")
         for role in (controller, plant):
             while True:
                 try:
@@ -218,16 +257,24 @@ def _supervise(plant: Role, controller: Role, progress) -> str | None:
 
 
 def _collect(cfg: RunConfig, out: Path, busload) -> dict | None:
+    """cycles.npz from the roles' own records; indexes.json from the logger's recording (the
+    roles' records when there is no telemetry), with the run's bus figures added."""
     try:
         c = np.load(out / "controller.npy")
         p = np.load(out / "plant.npy")
     except OSError:
         return None
     cycles = merge_roles(c, p)
-    indexes = write_run(out, cfg, cycles)
-    extra = {"late_rpdo": int(p["rpdo_late"][: cycles.size].sum()) if cycles.size else 0,
-             "overruns": int(c["overrun"][: cycles.size].sum()) if cycles.size else 0,
-             "busload": busload, "bus": cfg.bus}
-    indexes.update(extra)
-    (out / "indexes.json").write_text(json.dumps(indexes, indent=2, sort_keys=True) + "\n")
+    from .record import save_cycles
+
+    save_cycles(out / "cycles.npz", cycles)
+    logged = out / "indexes.json"
+    if cfg.telemetry_hub and logged.exists():
+        indexes = json.loads(logged.read_text())
+    else:
+        indexes = write_run(out, cfg, cycles, keep_cycles=False)
+    indexes.update({"late_rpdo": int(p["rpdo_late"][: cycles.size].sum()) if cycles.size else 0,
+                    "overruns": int(c["overrun"][: cycles.size].sum()) if cycles.size else 0,
+                    "busload": busload, "bus": cfg.bus})
+    logged.write_text(json.dumps(indexes, indent=2, sort_keys=True) + "\n")
     return indexes

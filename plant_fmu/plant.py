@@ -22,6 +22,7 @@ from hil import canopen_schedule as cs
 from hil.bus import BusConfig, open_bus, recv_spin
 from hil.config import RunConfig
 from hil.record import PLANT_DTYPE
+from hil.role import Telemetry
 
 from .drive import (BOOTUP, EMCY_HEARTBEAT, EMCY_PDO_LENGTH, NMT_START, NMT_STOP, OPERATIONAL,
                     STOPPED, DriveNode)
@@ -65,6 +66,9 @@ class Plant:
         self._heartbeat_due = 0.0
         self._consumer_seen: dict[int, float] = {}
         self.was_operational = False
+        self.telemetry = None
+        self.publish = None
+        self._late_events = 0
 
     # -- set-up --------------------------------------------------------------------------------
     def open(self) -> None:
@@ -81,10 +85,17 @@ class Plant:
             self._bus = open_bus(BusConfig(**self.cfg.bus))
         self._outputs = self._fmu.read()
         self._latch()
+        if self.telemetry is None:
+            self.telemetry = Telemetry(self.cfg, "plant")
+            self.publish = self.telemetry.push
         for node in self.nodes:
             self._send(cs.heartbeat_id(node.node_id), bytes([BOOTUP]))
 
     def close(self) -> None:
+        if self.telemetry is not None:
+            self.telemetry.event("end", cycles=self.k, counts=self.counts)
+            self.telemetry.close()
+            self.telemetry = None
         if self._fmu is not None:
             self._fmu.close()
         if self._bus is not None:
@@ -186,6 +197,9 @@ class Plant:
         late = k > 0 and not self._rpdo_fresh
         if late:
             self.counts["late_rpdo"] += 1
+            if self.publish is not None and self._late_events < 100:  # the rest are in the samples
+                self._late_events += 1
+                self.telemetry.event("late", frame="RPDO", cycle=k)
         self._rpdo_fresh = False
         period = self.cfg.period
         # the SYNC period seen here, from receive timestamps (kernel SO_TIMESTAMPNS on socketcan)
@@ -202,7 +216,10 @@ class Plant:
         fmu.do_step(dt)
         if k >= self.rows.size:
             self.rows = np.concatenate([self.rows, np.zeros(self.rows.size, PLANT_DTYPE)])
-        self.rows[k] = (k, self.t, enc_x, enc_y, x, y, vx, vy, fx, fy, d_x, d_y, tx, ty, sync_period, late)
+        row = (k, self.t, enc_x, enc_y, x, y, vx, vy, fx, fy, d_x, d_y, tx, ty, sync_period, late)
+        self.rows[k] = row
+        if self.publish is not None:
+            self.publish(row)
         self.t += dt
         self.k = k + 1
         self._outputs = fmu.read()
@@ -249,6 +266,9 @@ class Plant:
                               producer, 1000 * (now - seen))
                     node.fault(EMCY_HEARTBEAT)
                     self._emcy(node, EMCY_HEARTBEAT)
+                    if self.telemetry is not None:
+                        self.telemetry.event("fault", node=node.node_id, code=EMCY_HEARTBEAT,
+                                             reason=f"heartbeat of node {producer} lost")
                     self._consumer_seen.pop(producer, None)
 
     def record(self) -> np.ndarray:

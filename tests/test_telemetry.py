@@ -1,0 +1,694 @@
+"""Telemetry over Zenoh (hil.telemetry, hil.logger, hil.report, hil.monitor).
+
+Every session here is loopback only (tcp/127.0.0.1 on a random port in 17000-17999, or a unix
+socket under /tmp), with multicast scouting and gossip off; every test is bounded in time, closes
+its sessions, removes the /dev/shm zenoh files it created and leaves no process behind.
+"""
+import glob
+import json
+import math
+import os
+import random
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from hil import telemetry as tm
+from hil.config import RunConfig
+from hil.indexes import compute_indexes
+from hil.record import CONTROLLER_DTYPE, PLANT_DTYPE
+from hil.reference import run_reference
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# -- fixtures --------------------------------------------------------------------------------
+
+@pytest.fixture(autouse=True)
+def no_leftover_shm():
+    before = set(glob.glob("/dev/shm/*zenoh*"))
+    yield
+    for path in set(glob.glob("/dev/shm/*zenoh*")) - before:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass
+
+
+def free_port() -> int:
+    for _ in range(100):
+        port = random.randint(17000, 17999)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+                return port
+            except OSError:
+                continue
+    raise RuntimeError("no free port in 17000-17999")
+
+
+@pytest.fixture
+def endpoint():
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """10,000 realistic cycles (DCARC, circle, set 1, 2 s) split into the two roles' records."""
+    cfg = RunConfig(controller="dcarc", contour="circle", set=1, duration=2.0)
+    cycles = run_reference(cfg)
+    c = np.zeros(cycles.size, CONTROLLER_DTYPE)
+    p = np.zeros(cycles.size, PLANT_DTYPE)
+    for name in CONTROLLER_DTYPE.names:
+        if name in cycles.dtype.names:
+            c[name] = cycles[name]
+    for name in PLANT_DTYPE.names:
+        if name in cycles.dtype.names:
+            p[name] = cycles[name]
+    p["torque_x"], p["torque_y"] = cycles["cmd_x"], cycles["cmd_y"]
+    c["sync_ns"] = 10**12 + np.arange(cycles.size, dtype=np.int64) * 200_000 + (np.arange(cycles.size) % 7) * 300
+    c["wake_ns"] = 4000 + (np.arange(cycles.size) % 11) * 500
+    c["compute_ns"] = 30_000
+    p["sync_period_s"] = cfg.period
+    return cfg, cycles, c, p
+
+
+def push_rows(pub, rows, pace_every=50, pace_s=0.0005):
+    for i, row in enumerate(rows.tolist()):
+        pub.push(row)
+        if pace_every and (i + 1) % pace_every == 0:
+            time.sleep(pace_s)
+
+
+def nonlocal_sockets(pids) -> list[str]:
+    """Lines of `ss -tunap` of these pids whose local address is not loopback."""
+    out = subprocess.run(["ss", "-tunap"], capture_output=True, text=True, timeout=10).stdout
+    bad = []
+    for line in out.splitlines()[1:]:
+        if not any(f"pid={pid}," in line for pid in pids):
+            continue
+        cols = line.split()
+        local = cols[4]
+        host = local.rsplit(":", 1)[0].strip("[]")
+        if host.split("%")[0] not in ("127.0.0.1", "::1", "::ffff:127.0.0.1"):
+            bad.append(line)
+    return bad
+
+
+def ss_lines(pids) -> list[str]:
+    out = subprocess.run(["ss", "-tunap"], capture_output=True, text=True, timeout=10).stdout
+    return [ln for ln in out.splitlines() if any(f"pid={pid}," in ln for pid in pids)]
+
+
+needs_ss = pytest.mark.skipif(subprocess.run(["sh", "-c", "command -v ss"], capture_output=True).returncode,
+                              reason="ss (iproute2) not installed")
+
+
+def wait_until(cond, timeout, step=0.01):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+# -- configuration and codec ------------------------------------------------------------------
+
+def test_configs_stay_on_loopback():
+    def get(cfg, key):
+        return json.loads(cfg.get_json(key))
+
+    r = tm.router_config(["tcp/127.0.0.1:17001", tm.unix_endpoint("x y")])
+    assert get(r, "mode") == "router"
+    assert get(r, "scouting/multicast/enabled") is False
+    assert get(r, "scouting/gossip/enabled") is False
+    assert get(r, "listen/endpoints") == ["tcp/127.0.0.1:17001", "unixsock-stream//tmp/hil-x_y.sock"]
+    assert get(r, "connect/endpoints") == []
+    c = tm.client_config(["tcp/127.0.0.1:17001"])
+    assert get(c, "mode") == "client" and get(c, "listen/endpoints") == []
+    assert get(c, "scouting/multicast/enabled") is False and get(c, "scouting/gossip/enabled") is False
+    for bad in ("tcp/0.0.0.0:7447", "tcp/192.168.1.2:7447", "udp/127.0.0.1:7447", "tcp/[::]:7447"):
+        with pytest.raises(ValueError, match="endpoint"):
+            tm.router_config([bad])
+
+
+def test_batch_roundtrip_and_errors():
+    rows = np.zeros(3, tm.TELEMETRY_DTYPES["plant"])
+    rows["seq"] = [7, 8, 9]
+    rows["x"] = [0.1, 0.2, 0.3]
+    payload = tm.encode_batch("plant", rows)
+    assert len(payload) == 20 + 3 * 105
+    role, got = tm.decode_batch(payload)
+    assert role == "plant" and np.array_equal(got, rows)
+    assert tm.TELEMETRY_DTYPES["controller"].itemsize == 177
+    assert tm.TELEMETRY_DTYPES["controller"].names[0] == "seq"
+    assert tm.TELEMETRY_DTYPES["controller"].names[1:] == CONTROLLER_DTYPE.names
+    with pytest.raises(ValueError, match="magic"):
+        tm.decode_batch(b"XXXX" + payload[4:])
+    with pytest.raises(ValueError, match="version 2"):
+        tm.decode_batch(payload[:4] + struct.pack("<H", 2) + payload[6:])
+    with pytest.raises(ValueError, match="size"):
+        tm.decode_batch(payload[:-1])
+    with pytest.raises(ValueError, match="shorter"):
+        tm.decode_batch(payload[:10])
+    with pytest.raises(ValueError, match="role code"):
+        tm.decode_batch(payload[:6] + b"\x05" + payload[7:])
+
+
+# -- an outside subscriber, with only the documented schema ------------------------------------
+
+# The layout exactly as the hil.telemetry docstring documents it (not imported from the bench).
+DOC_HEADER = "<4sHBBIQ"
+DOC_ROWS = {
+    0: np.dtype([("seq", "<u8"), ("k", "<u4"), ("t", "<f8"), ("enc_x", "<i4"), ("enc_y", "<i4"),
+                 ("cmd_x", "<i2"), ("cmd_y", "<i2"), ("u_x", "<f8"), ("u_y", "<f8"), ("xd", "<f8"),
+                 ("yd", "<f8"), ("eps_c", "<f8"), ("eps_t", "<f8"), ("theta_hat", "<f8", (8,)),
+                 ("sync_ns", "<i8"), ("wake_ns", "<i8"), ("compute_ns", "<i8"),
+                 ("sync_to_rpdo_ns", "<i8"), ("overrun", "u1")]),
+    1: np.dtype([("seq", "<u8"), ("k", "<u4"), ("t", "<f8"), ("enc_x", "<i4"), ("enc_y", "<i4"),
+                 ("x", "<f8"), ("y", "<f8"), ("vx", "<f8"), ("vy", "<f8"), ("force_x", "<f8"),
+                 ("force_y", "<f8"), ("d_x", "<f8"), ("d_y", "<f8"), ("torque_x", "<i2"),
+                 ("torque_y", "<i2"), ("sync_period_s", "<f8"), ("rpdo_late", "u1")]),
+}
+
+
+def outside_config(mode, port, listen=False):
+    key = "listen" if listen else "connect"
+    return zenoh.Config.from_json5(json.dumps({
+        "mode": mode, key: {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))
+
+
+@needs_ss
+def test_an_outside_subscriber_decodes_the_documented_schema(reference):
+    _, _, c, p = reference
+    port = free_port()
+    run_id = "ext-test"
+    got = {0: [], 1: []}
+    events, alive = [], []
+
+    def on_cycles(sample):
+        buf = sample.payload.to_bytes()
+        magic, version, role, _, n, first = struct.unpack_from(DOC_HEADER, buf)
+        assert magic == b"HILT" and version == 1
+        assert len(buf) == struct.calcsize(DOC_HEADER) + n * DOC_ROWS[role].itemsize
+        rows = np.frombuffer(buf, DOC_ROWS[role], count=n, offset=struct.calcsize(DOC_HEADER))
+        assert rows["seq"][0] == first
+        got[role].append(rows.copy())
+
+    with zenoh.open(outside_config("router", port, listen=True)) as hub, \
+            zenoh.open(outside_config("client", port)) as outside, \
+            tm.session("client", [f"tcp/127.0.0.1:{port}"]) as bench:
+        subs = [outside.declare_subscriber(f"hil/{run_id}/*/cycles", on_cycles),
+                outside.declare_subscriber(f"hil/{run_id}/events", lambda s: events.append(json.loads(s.payload.to_bytes()))),
+                outside.liveliness().declare_subscriber(f"hil/{run_id}/alive/*",
+                                                        lambda s: alive.append((str(s.key_expr), s.kind)), history=True)]
+        pc = tm.Publisher(bench, run_id, "controller", batch=50)
+        pp = tm.Publisher(bench, run_id, "plant", batch=50)
+        pc.serve_info({"controller": "dcarc", "contour": "circle", "period": 0.0002})
+        assert wait_until(lambda: len(alive) >= 2, 5)
+        time.sleep(0.2)  # subscriptions propagate
+        push_rows(pc, c[:1000])
+        push_rows(pp, p[:1000])
+        pc.event("end", cycles=1000)
+        replies = [r.ok.payload.to_bytes() for r in outside.get(f"hil/{run_id}/info", timeout=2) if r.ok]
+        assert wait_until(lambda: sum(a.size for a in got[0]) == 1000 and sum(a.size for a in got[1]) == 1000, 5)
+        assert not nonlocal_sockets([os.getpid()]), ss_lines([os.getpid()])
+        pc.close()
+        pp.close()
+        assert wait_until(lambda: sum(k == zenoh.SampleKind.DELETE for _, k in alive) == 2, 5)
+        for s in subs:
+            s.undeclare()
+        del hub
+    ctrl = np.concatenate(got[0])
+    plant = np.concatenate(got[1])
+    assert np.array_equal(ctrl["seq"], np.arange(1000)) and np.array_equal(plant["seq"], np.arange(1000))
+    for name in CONTROLLER_DTYPE.names:
+        np.testing.assert_array_equal(ctrl[name], c[name][:1000], err_msg=name)
+    for name in PLANT_DTYPE.names:
+        np.testing.assert_array_equal(plant[name], p[name][:1000], err_msg=name)
+    assert {a for a, _ in alive} == {f"hil/{run_id}/alive/controller", f"hil/{run_id}/alive/plant"}
+    end = [e for e in events if e["kind"] == "end"]
+    assert end and end[0]["role"] == "controller" and end[0]["samples"] == 1000 and end[0]["cycles"] == 1000
+    info = json.loads(replies[0])
+    assert info["contour"] == "circle" and info["run_id"] == run_id and "started_unix_ns" in info
+
+
+# -- the hot path ----------------------------------------------------------------------------
+
+class StalledPut:
+    """Stands in for the zenoh publisher: every put sleeps (a stalled network)."""
+
+    def __init__(self, delay):
+        self.delay, self.calls = delay, 0
+
+    def put(self, payload):
+        self.calls += 1
+        time.sleep(self.delay)
+
+    def undeclare(self):
+        pass
+
+
+def test_push_never_blocks_and_counts_drops(endpoint, reference):
+    _, _, c, _ = reference
+    rows = c.tolist()
+    with tm.session("router", [endpoint]) as hub, tm.session("client", [endpoint]) as s:
+        pub = tm.Publisher(s, "stall", "controller", batch=50, max_pending=8)
+        real = pub._pub
+        pub._pub = StalledPut(0.05)
+        t0 = time.perf_counter()
+        for i in range(10_000):
+            pub.push(rows[i])
+        elapsed = time.perf_counter() - t0
+        assert elapsed < 1.0, f"10,000 pushes took {elapsed:.3f} s with the sender stalled"
+        assert pub.dropped_samples > 0 and pub.dropped_samples % 50 == 0
+        assert pub.pushed_samples == 10_000
+        print(f"\nstalled sender: 10,000 pushes in {elapsed * 1e3:.1f} ms, dropped {pub.dropped_samples} samples")
+        pub._queue.queue.clear()  # let close() finish without waiting out the stalled puts
+        pub._pub = real
+        pub.close(timeout=1.0)
+        del hub
+
+
+def test_push_cost(endpoint, reference):
+    """push() cost over 20,000 calls with a live sender; only a very loose bound (p50 < 200 µs)
+    is asserted because CI machines are noisy; the figures are printed."""
+    _, _, c, _ = reference
+    rows = c.tolist() * 2
+    with tm.session("router", [endpoint]) as hub, tm.session("client", [endpoint]) as s:
+        received = [0]
+        sub = hub.declare_subscriber("hil/cost/**", lambda smp: received.__setitem__(0, received[0] + 1))
+        pub = tm.Publisher(s, "cost", "controller", batch=50, max_pending=1024)
+        time.sleep(0.2)
+        ns = np.empty(20_000, np.int64)
+        clock = time.perf_counter_ns
+        for i in range(20_000):
+            t0 = clock()
+            pub.push(rows[i])
+            ns[i] = clock() - t0
+            if i % 50 == 49:
+                time.sleep(0.0002)
+        pub.close()
+        sub.undeclare()
+    p50, p99, mx = np.percentile(ns, 50) / 1e3, np.percentile(ns, 99) / 1e3, ns.max() / 1e3
+    print(f"\npush(): median {p50:.2f} µs, p99 {p99:.2f} µs, max {mx:.1f} µs over 20,000 calls; "
+          f"dropped {pub.dropped_samples}")
+    assert p50 < 200
+
+
+# -- the logger, in process ------------------------------------------------------------------
+
+class DropOne:
+    """Forwards puts to the real publisher except the `which`-th one."""
+
+    def __init__(self, real, which):
+        self.real, self.which, self.calls = real, which, 0
+
+    def put(self, payload):
+        self.calls += 1
+        if self.calls != self.which:
+            self.real.put(payload)
+
+    def undeclare(self):
+        self.real.undeclare()
+
+
+def _logged_run(tmp_path, endpoint, cfg, c, p, drop_batch=None):
+    from hil.logger import Logger
+
+    out = tmp_path / "run"
+    logger = Logger("e2e", out, cfg.to_dict(), listen=[endpoint]).start()
+    try:
+        with tm.session("client", [endpoint]) as s:
+            pc = tm.Publisher(s, "e2e", "controller", batch=50, max_pending=512)
+            pp = tm.Publisher(s, "e2e", "plant", batch=50, max_pending=512)
+            if drop_batch:
+                pc._pub = DropOne(pc._pub, drop_batch)
+            assert wait_until(lambda: logger.stats()["received_batches"] is not None and len(logger._alive) == 2, 5)
+            time.sleep(0.2)
+            t0 = time.perf_counter()
+            for i, (rc, rp) in enumerate(zip(c.tolist(), p.tolist())):
+                pc.push(rc)
+                pp.push(rp)
+                if i % 50 == 49:
+                    time.sleep(0.0002)
+            pc.event("end", cycles=int(c.size))
+            pp.event("end", cycles=int(p.size))
+            want = 2 * c.size - (50 if drop_batch else 0)
+            assert wait_until(lambda: sum(logger.received_samples.values()) >= want, 10)
+            elapsed = time.perf_counter() - t0
+            reason = logger.wait(timeout=10)
+            pc.close()
+            pp.close()
+    finally:
+        logger.close()
+    from hil.report import write_report
+
+    indexes = write_report(logger.path, out)
+    return out, indexes, reason, elapsed, logger.stats()
+
+
+def _close(a, b, path=""):
+    if isinstance(a, dict):
+        for k, v in a.items():
+            if k == "config":
+                continue
+            _close(v, b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and not math.isnan(a):
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-300), path
+    elif isinstance(a, float):
+        assert b is None or math.isnan(b), path
+    else:
+        assert a == b, path
+
+
+def test_logger_end_to_end(tmp_path, endpoint, reference):
+    cfg, cycles, c, p = reference
+    out, indexes, reason, elapsed, stats = _logged_run(tmp_path, endpoint, cfg, c, p)
+    assert "end of run" in reason
+    assert (out / "recording.mcap").stat().st_size > 0
+    for name in ("indexes.json", "report.md", "contour_xy.png", "contour_error.png", "commands.png", "theta_hat.png"):
+        assert (out / name).is_file(), name
+    on_disk = json.loads((out / "indexes.json").read_text())
+    expected = compute_indexes(cycles, cfg.contour, cfg.to_dict())
+    _close(expected, on_disk)
+    assert on_disk["lost_samples"] == {"controller": 0, "plant": 0, "total": 0}
+    assert on_disk["cycles"] == cycles.size == 10_000
+    assert on_disk["timing"]["cycles"] == 10_000 and on_disk["timing"]["period_mean_us"] == pytest.approx(200.0, abs=0.01)
+    assert on_disk["recording"]["complete"] is True
+    print(f"\nend to end: 2 x {cycles.size} samples in {elapsed * 1e3:.0f} ms "
+          f"({2 * cycles.size / elapsed:.0f} samples/s incl. pacing); logger queue high-water "
+          f"{stats['queue_high_water']}")
+    # the recording alone gives back the same rows
+    from hil.report import read_recording
+
+    rec = read_recording(out / "recording.mcap")
+    from hil.record import merge_roles
+
+    merged = merge_roles(rec.controller, rec.plant)
+    for name in cycles.dtype.names:
+        np.testing.assert_array_equal(merged[name], cycles[name], err_msg=name)
+    assert {e["kind"] for e in rec.events} >= {"end", "alive", "logger_stats"}
+    assert rec.info["contour"] == "circle"
+    report = (out / "report.md").read_text()
+    assert "εc,rms" in report and "lost samples" in report and "wake_p99_us" in report
+
+
+def test_logger_counts_a_dropped_batch(tmp_path, endpoint, reference):
+    cfg, cycles, c, p = reference
+    out, indexes, reason, _, _ = _logged_run(tmp_path, endpoint, cfg, c[:3000], p[:3000], drop_batch=3)
+    assert indexes["lost_samples"] == {"controller": 50, "plant": 0, "total": 50}
+    assert indexes["cycles"] == 3000 - 50
+
+
+# -- a killed logger leaves a readable file ---------------------------------------------------
+
+@needs_ss
+def test_killed_logger_leaves_a_readable_recording(tmp_path, reference):
+    from hil.report import read_recording, write_report
+
+    cfg, _, c, p = reference
+    port = free_port()
+    run_id = f"kill{random.randint(0, 10**6)}"
+    unix_ep = tm.unix_endpoint(run_id)
+    sock_path = tm.unix_socket_path(unix_ep)
+    assert sock_path.startswith("/tmp/hil-")
+    config_path = tmp_path / "config.json"
+    config_path.write_text(cfg.to_json())
+    out = tmp_path / "run"
+    env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "hil.logger", "--run", run_id, "--out", str(out),
+                             "--listen", f"tcp/127.0.0.1:{port}", unix_ep, "--config", str(config_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
+                            start_new_session=True)
+    try:
+        ready = []
+        reader = threading.Thread(target=lambda: ready.append(proc.stdout.readline()), daemon=True)
+        reader.start()
+        reader.join(30)
+        assert ready and json.loads(ready[0])["event"] == "ready", (ready, proc.poll())
+        with tm.session("client", [unix_ep]) as s:
+            pc = tm.Publisher(s, run_id, "controller")
+            pp = tm.Publisher(s, run_id, "plant")
+            time.sleep(0.3)
+            t_end = time.monotonic() + 1.0
+            i = 0
+            rows_c, rows_p = c.tolist(), p.tolist()
+            while time.monotonic() < t_end and i < c.size:  # about 5 kHz
+                for _ in range(50):
+                    pc.push(rows_c[i])
+                    pp.push(rows_p[i])
+                    i += 1
+                time.sleep(0.01)
+            pc.flush()
+            pp.flush()
+            bad = nonlocal_sockets([os.getpid(), proc.pid])
+            lines = ss_lines([os.getpid(), proc.pid])
+            assert lines and not bad, bad
+            time.sleep(0.6)  # more than the logger's flush period
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(10)
+            pc.close()
+            pp.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        proc.stdout.close()
+        proc.stderr.close()
+        tm.remove_unix_socket(unix_ep)  # a SIGKILLed router leaves its socket and .lock
+    assert not os.path.exists(sock_path) and not os.path.exists(sock_path + ".lock")
+    assert proc.returncode == -signal.SIGKILL
+    rec = read_recording(out / "recording.mcap")
+    assert not rec.complete
+    n_c, n_p = rec.rows["controller"].size, rec.rows["plant"].size
+    assert 0 < n_c <= i and 0 < n_p <= i
+    assert n_c >= i - 2000  # at most ~0.25 s of samples was still unflushed at the kill
+    idx = write_report(out / "recording.mcap", tmp_path / "report")
+    assert idx["cycles"] == min(n_c, n_p) and idx["recording"]["complete"] is False
+    print(f"\nkilled logger: pushed {i} per role, recovered {n_c} controller / {n_p} plant samples")
+
+
+# -- the monitor ------------------------------------------------------------------------------
+
+def synthetic_state():
+    from hil.monitor import MonitorState
+
+    st = MonitorState("r1")
+    st.info = {"controller": "arc", "contour": "ellipse", "set": 2, "period": 0.0002}
+    rows = np.zeros(1000, tm.TELEMETRY_DTYPES["controller"])
+    rows["seq"] = np.arange(1000)
+    rows["t"] = rows["seq"] * 0.0002
+    rows["eps_c"] = 2e-6
+    rows["eps_c"][500] = -7e-6
+    rows["u_x"], rows["u_y"] = 0.25, -0.5
+    rows["theta_hat"] = np.arange(8) * 0.1
+    rows["sync_ns"] = rows["seq"].astype(np.int64) * 200_000
+    rows["sync_ns"][10] += 3000
+    rows["wake_ns"] = 5000
+    for i in range(10):
+        st.update("controller", rows[i * 100:(i + 1) * 100], now=100.0 + i * 0.02)
+    st.set_alive("controller", True)
+    st.set_alive("plant", False)
+    return st
+
+
+def test_monitor_render_shows_the_figures():
+    from rich.console import Console
+
+    from hil.monitor import render
+
+    st = synthetic_state()
+    f = st.figures(now=100.2)
+    assert f["rate_hz"] == pytest.approx(900 / 0.18)
+    assert f["ec_max_um"] == pytest.approx(7.0)
+    assert f["wake_p99_us"] == pytest.approx(5.0) and f["period_us"] == pytest.approx(200.0, abs=0.01)
+    assert f["period_jitter_max_us"] == pytest.approx(3.0)
+    console = Console(record=True, width=140, color_system=None)
+    console.print(render(st, now=100.2))
+    text = console.export_text()
+    for needle in ("εc", "alive", "gone", "θ̂", "u_x", "p50", "5000", "7.000", "+0.2500", "arc ellipse set 2", "r1",
+                   "[samples/s]", "[µs]"):
+        assert needle in text, needle
+
+
+def test_monitor_finds_the_run_and_renders_frames(endpoint, reference):
+    from hil import monitor
+
+    _, _, c, _ = reference
+    with tm.session("router", [endpoint]) as hub, tm.session("client", [endpoint]) as s:
+        pub = tm.Publisher(s, "mon-run", "controller")
+        pub.serve_info({"controller": "dcarc", "contour": "circle", "set": 1})
+        time.sleep(0.2)
+        assert monitor.discover_run(hub) == "mon-run"
+        stop = threading.Event()
+
+        def feed():
+            rows = c.tolist()
+            i = 0
+            while not stop.is_set() and i < len(rows):
+                for _ in range(50):
+                    pub.push(rows[i])
+                    i += 1
+                time.sleep(0.01)
+
+        t = threading.Thread(target=feed)
+        t.start()
+        try:
+            with tm.session("client", [endpoint]) as ms:
+                m = monitor.Monitor(ms, "mon-run")
+                assert wait_until(lambda: (m.poll(), m.state.samples["controller"] > 0)[1], 5)
+                assert wait_until(lambda: m.state.alive.get("controller") is True, 5)
+                m.close()
+            import argparse
+
+            args = argparse.Namespace(run_id=None, connect=[endpoint], frames=3, once=False, refresh=10)
+            t0 = time.monotonic()
+            assert monitor.run(args) == 0
+            assert time.monotonic() - t0 < 10
+        finally:
+            stop.set()
+            t.join(5)
+            pub.close()
+        del hub
+
+
+# -- the logger as a process: it ends by itself ------------------------------------------------
+
+def _start_logger(tmp_path, run_id, port, cfg):
+    config_path = tmp_path / "config.json"
+    config_path.write_text(cfg.to_json())
+    env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "hil.logger", "--run", run_id, "--out", str(tmp_path / "run"),
+                             "--listen", f"tcp/127.0.0.1:{port}", "--config", str(config_path), "--timeout", "60"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
+                            start_new_session=True)
+    lines = []
+
+    def read():
+        for line in proc.stdout:
+            lines.append(line)
+
+    threading.Thread(target=read, daemon=True).start()
+    assert wait_until(lambda: lines or proc.poll() is not None, 30)
+    assert lines and json.loads(lines[0])["event"] == "ready", (lines, proc.poll(), proc.stderr.read())
+    return proc, lines
+
+
+def _reap(proc):
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(10)
+    proc.stdout.close()
+    proc.stderr.close()
+
+
+def test_logger_process_ends_after_the_end_events(tmp_path, reference):
+    cfg, cycles, c, p = reference
+    port = free_port()
+    proc, lines = _start_logger(tmp_path, "proc-end", port, cfg)
+    try:
+        with tm.session("client", [f"tcp/127.0.0.1:{port}"]) as s:
+            pc = tm.Publisher(s, "proc-end", "controller")
+            pp = tm.Publisher(s, "proc-end", "plant")
+            time.sleep(0.3)
+            for i, (rc, rp) in enumerate(zip(c[:2000].tolist(), p[:2000].tolist())):
+                pc.push(rc)
+                pp.push(rp)
+                if i % 50 == 49:
+                    time.sleep(0.002)
+            pc.event("end")
+            pp.event("end")
+            t0 = time.monotonic()
+            proc.wait(20)
+            took = time.monotonic() - t0
+            pc.close()
+            pp.close()
+    finally:
+        _reap(proc)
+    assert proc.returncode == 0, proc.stderr
+    done = json.loads(lines[-1])
+    assert done["event"] == "done" and done["lost_samples"]["total"] == 0
+    assert Path(done["indexes"]).is_file() and Path(done["report"]).is_file() and len(done["plots"]) == 4
+    idx = json.loads(Path(done["indexes"]).read_text())
+    assert idx["cycles"] == 2000 and idx["recording"]["complete"]
+    print(f"\nlogger process: exited {took:.2f} s after the end events (report included)")
+
+
+def test_logger_process_stops_cleanly_on_sigterm(tmp_path, reference):
+    from hil.report import read_recording
+
+    cfg, _, c, p = reference
+    port = free_port()
+    proc, lines = _start_logger(tmp_path, "proc-term", port, cfg)
+    try:
+        with tm.session("client", [f"tcp/127.0.0.1:{port}"]) as s:
+            pc = tm.Publisher(s, "proc-term", "controller")
+            time.sleep(0.3)
+            push_rows(pc, c[:500], pace_s=0.002)
+            pc.flush()
+            time.sleep(0.2)
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(20)
+            pc.close()
+    finally:
+        _reap(proc)
+    assert proc.returncode == 0
+    rec = read_recording(tmp_path / "run" / "recording.mcap")
+    assert rec.complete and rec.rows["controller"].size == 500
+    assert "SIGTERM" in rec.logger_stats()["end_reason"]
+
+
+def test_a_dead_publisher_ends_the_recording(tmp_path, endpoint, reference):
+    """A role whose liveliness token goes without an end event (it died) ends the run."""
+    from hil.logger import Logger
+
+    _, _, c, _ = reference
+    logger = Logger("dead", tmp_path / "run", {"contour": "circle", "period": 0.0002}, listen=[endpoint]).start()
+    try:
+        with tm.session("client", [endpoint]) as s:
+            pc = tm.Publisher(s, "dead", "controller")
+            assert wait_until(lambda: "controller" in logger._alive, 5)
+            push_rows(pc, c[:200])
+            pc.flush()
+            pc.close()  # token gone, no end event
+        reason = logger.wait(timeout=10)
+    finally:
+        logger.close()
+    assert "controller" in reason and "died" in reason
+
+
+def test_reader_tolerates_a_file_cut_anywhere(tmp_path, endpoint, reference):
+    from hil.report import read_recording
+
+    cfg, _, c, p = reference
+    out, _, _, _, _ = _logged_run(tmp_path, endpoint, cfg, c[:2000], p[:2000])
+    data = (out / "recording.mcap").read_bytes()
+    full = read_recording(out / "recording.mcap")
+    assert full.complete and full.rows["controller"].size == 2000
+    counts = []
+    for cut in [0, 5, 8, 40, 300] + list(np.linspace(400, len(data) - 1, 15).astype(int)):
+        path = tmp_path / f"cut{cut}.mcap"
+        path.write_bytes(data[:cut])
+        rec = read_recording(path)  # never raises
+        assert not rec.complete
+        counts.append(rec.rows["controller"].size)
+        # what it returns is a prefix of the full recording
+        n = rec.rows["controller"].size
+        assert np.array_equal(rec.rows["controller"], full.rows["controller"][:n])
+    assert counts == sorted(counts) and counts[-1] > 0
