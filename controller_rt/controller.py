@@ -2,17 +2,19 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 from hil import canopen_schedule as cs
 from hil.bus import BusConfig, open_bus
 from hil.config import RunConfig
-from hil.role import Telemetry
+from hil.role import Telemetry, helpers_off_loop_cpu
 
 from .core import ControllerCore
 from .cyclic import CyclicMaster
 from .master import DriveMaster
 
 log = logging.getLogger("hil.controller")
+GIL_SWITCH_S = 50e-6
 
 
 class ControllerRole:
@@ -27,6 +29,7 @@ class ControllerRole:
         self.master = DriveMaster(self.bus, self.profile, cfg.period, heartbeat_ms=cfg.heartbeat_ms,
                                   consumer_timeout_ms=cfg.consumer_timeout_ms)
         self.core = ControllerCore(cfg.controller, cfg.contour, cfg.period)
+        helpers_off_loop_cpu(cfg, cfg.controller_cpu)
         self.telemetry = Telemetry(cfg, "controller")
         self.cyclic = CyclicMaster(self.bus, self.profile, self.core, cfg.cycles, spin_s=cfg.poll_us * 1e-6,
                                    publish=self.telemetry.push)
@@ -43,13 +46,22 @@ class ControllerRole:
             tel.event("state", state="OPERATION ENABLED", nodes=list(self.profile.node_ids))
             if on_enabled:
                 on_enabled()
-            bus.set_filters(cs.controller_can_filters(self.profile))
+            # kernel filters where the kernel filters (socketcan); elsewhere python-can would filter in
+            # Python, and a recv(0) that meets a filtered frame (udp_multicast loops our own frames
+            # back) returns None with more frames queued behind it: the cyclic path filters itself
+            if cfg.bus.get("interface") == "socketcan":
+                bus.set_filters(cs.controller_can_filters(self.profile))
             if cfg.mode == "realtime":
-                from hil.realtime import DeadlineClock, format_setup, setup_realtime
+                from hil.realtime import DeadlineClock, NaiveClock, format_setup, setup_realtime
 
-                self.setup_report = format_setup(setup_realtime(priority=cfg.rt_priority, cpu=cfg.controller_cpu))
+                self.setup_report = format_setup(setup_realtime(priority=cfg.rt_priority or None,
+                                                                cpu=cfg.controller_cpu))
                 log.info("real-time setup:\n%s", self.setup_report)
-                self.cyclic.run_realtime(DeadlineClock(cfg.period), progress=progress)
+                # another Python thread (telemetry's sender) gives the GIL back after this long, not 5 ms
+                sys.setswitchinterval(GIL_SWITCH_S)
+                # The n-th SYNC is due at t0 + n Ts: after a stall the late ones go out at once
+                clock = NaiveClock(cfg.period) if cfg.clock == "naive" else DeadlineClock(cfg.period, catch_up=True)
+                self.cyclic.run_realtime(clock, progress=progress)
             else:
                 self.cyclic.run_lockstep(progress=progress)
             clean = True

@@ -41,7 +41,7 @@ class CyclicMaster:
         self.spin_s = 0.0 if type(bus).__name__ == "VirtualBus" else spin_s
         self.rows = np.zeros(cycles, CONTROLLER_DTYPE)
         self.k = 0
-        self.counts = {"late_tpdo": 0, "emcy": 0, "overruns": 0, "unexpected": 0}
+        self.counts = {"late_tpdo": 0, "stale_tpdo": 0, "emcy": 0, "overruns": 0, "unexpected": 0}
         self.tpdo_ids = set(profile.tpdo_cob_ids)
         self._sync = can.Message(arbitration_id=cs.SYNC, data=b"", is_extended_id=False)
         self._n_tpdo = len(profile.tpdo_cob_ids)
@@ -67,9 +67,7 @@ class CyclicMaster:
         bus, profile = self.bus, self.profile
         while got < need:
             left = (deadline_ns - time.monotonic_ns()) / 1e9
-            if left <= 0:
-                return False
-            msg = recv_spin(bus, left, self.spin_s)
+            msg = recv_spin(bus, left, self.spin_s) if left > 0 else bus.recv(0.0)
             if msg is None:
                 return False
             cob_id = msg.arbitration_id
@@ -92,6 +90,15 @@ class CyclicMaster:
             elif not cs.HEARTBEAT_BASE <= cob_id < cs.HEARTBEAT_BASE + 0x80:
                 self.counts["unexpected"] += 1
         return True
+
+    def _drain(self) -> None:
+        recv = self.bus.recv
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return
+            if msg.arbitration_id in self.tpdo_ids:
+                self.counts["stale_tpdo"] += 1
 
     def run_lockstep(self, progress=None, progress_every: int = 2500) -> None:
         enc = [0, 0]
@@ -128,6 +135,10 @@ class CyclicMaster:
         Ts = core.Ts
         period_ns = clock.period_ns
         cmd = (0, 0)
+        # Waiting for the TPDO ends this long before the next SYNC is due, to leave time for the
+        # law and the RPDO. A late loop (catching up after a stall) does not wait at all: it
+        # takes a TPDO only if one is queued, and otherwise keeps the previous command.
+        margin_ns = 80_000
         clock.start()
         n_ticks = self.cycles
         i = 0
@@ -141,7 +152,7 @@ class CyclicMaster:
             deadline = clock.deadline_ns  # the next SYNC's deadline
             t_sync = time.monotonic_ns()
             bus.send(sync)
-            on_time = self._receive_tpdos(t_sync + period_ns - 20_000, enc)
+            on_time = self._receive_tpdos(min(t_sync + period_ns, deadline) - margin_ns, enc)
             t0 = time.monotonic_ns()
             if on_time:
                 cmd = core.step(k, enc[0], enc[1])
@@ -152,6 +163,9 @@ class CyclicMaster:
             overrun = t1 > deadline
             if overrun:
                 self.counts["overruns"] += 1
+            # in the slack before the next deadline: a TPDO still queued answers an earlier SYNC and
+            # must not pass for the next one's (and udp_multicast's echoes of our own frames go too)
+            self._drain()
             ref = core.ref
             row = (k, k * Ts, enc[0], enc[1], cmd[0], cmd[1], core.u[0], core.u[1],
                    ref.xd if ref else 0.0, ref.yd if ref else 0.0, core.eps[0], core.eps[1],

@@ -99,6 +99,8 @@ def cmd_run(args) -> int:
     cfg = _config(args)
     cfg.mode, cfg.profile, cfg.allow_overload = args.mode, args.profile, args.allow_overload
     cfg.telemetry_hub = None if args.no_telemetry else args.telemetry
+    cfg.rt_priority, cfg.controller_cpu, cfg.plant_cpu = args.rt_priority, args.controller_cpu, args.plant_cpu
+    cfg.clock = args.clock
     if args.nodes:
         try:
             cfg.node_ids = [int(n, 0) for n in args.nodes.split(",")]
@@ -204,6 +206,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--telemetry", default="tcp/127.0.0.1:7447", metavar="ENDPOINT",
                    help="the Zenoh hub the logger hosts (loopback; default tcp/127.0.0.1:7447)")
     p.add_argument("--no-telemetry", action="store_true", help="no logger: indexes from the roles' records")
+    p.add_argument("--rt-priority", type=int, default=80,
+                   help="realtime mode: SCHED_FIFO priority of the controller (the plant gets one less); 0 for none")
+    p.add_argument("--controller-cpu", type=int, default=1, help="realtime mode: CPU of the controller's loop")
+    p.add_argument("--plant-cpu", type=int, default=0, help="realtime mode: CPU of the plant")
+    p.add_argument("--clock", choices=("deadline", "naive"), default="deadline",
+                   help="realtime loop: absolute deadlines (default), or the deliberately naive sleep(Ts)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("bench", help="benchmarks: figures, not pass/fail")

@@ -77,6 +77,7 @@ class RunConfig:
     # here; polling wins only where a core is free for each spinning process.
     poll_us: int = 0
     rt_priority: int | None = None  # SCHED_FIFO priority of the controller (plant: one less)
+    clock: str = "deadline"  # "naive": time.sleep(Ts) with no deadline arithmetic, to show it fails
     controller_cpu: int | None = None
     plant_cpu: int | None = None
 

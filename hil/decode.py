@@ -33,7 +33,10 @@ def decode_capture(path: str | Path, profile: str = "fd", node_ids=None) -> tupl
         reader = can.LogReader(str(path))
     except (OSError, ValueError) as exc:
         raise ValueError(f"{path}: cannot read as a CAN log: {exc}") from None
-    for msg in reader:
+    # Causal order is timestamp order: with several receivers, the kernel can queue a drive's
+    # answer in candump's socket before the SYNC it answers (seen on vcan with 2 CPUs), but each
+    # frame carries the time it entered the bus.
+    for msg in sorted(reader, key=lambda m: m.timestamp):
         cid, data = msg.arbitration_id, bytes(msg.data)
         if cid == cs.SYNC:
             if cur is not None:

@@ -329,9 +329,12 @@ class DeadlineClock(_ClockBase):
 
     def __init__(self, period_s: float, spin_ns: int = 60_000,
                  clock_ns: Callable[[], int] | None = None,
-                 sleep: Callable[[float], None] | None = None):
+                 sleep: Callable[[float], None] | None = None, catch_up: bool = False):
         super().__init__(period_s, clock_ns, sleep)
         self.spin_ns = int(spin_ns)
+        # catch_up: after a stall, serve the missed ticks at once, one after the other, so that
+        # the n-th tick served is always tick n (due at t0 + n * period): the count never drifts
+        self.catch_up = bool(catch_up)
 
     def wait(self) -> int:
         dl = self.deadline_ns
@@ -340,7 +343,9 @@ class DeadlineClock(_ClockBase):
         clock = self._clock
         period = self.period_ns
         now = clock()
-        if now - dl > period:  # overrun: skip ahead on the grid, no catch-up burst
+        if now - dl > period and self.catch_up:
+            self.overruns += 1
+        elif now - dl > period:  # overrun: skip ahead on the grid, no catch-up burst
             t0 = self.t0_ns
             m = -((t0 - now) // period)  # ceil((now - t0) / period)
             self.overruns += 1

@@ -98,6 +98,19 @@ def save_record(out: str | None, name: str, rows: np.ndarray) -> Path | None:
     return path
 
 
+def helpers_off_loop_cpu(cfg: RunConfig, loop_cpu: int | None) -> None:
+    """Realtime mode: move this process to the other CPUs before it starts helper threads (zenoh's
+    runtime, telemetry's sender), which inherit the affinity; the loop's thread then pins itself
+    to `loop_cpu` (hil.realtime.setup_realtime) and has that CPU to itself."""
+    import os
+
+    if cfg.mode != "realtime" or loop_cpu is None:
+        return
+    others = set(os.sched_getaffinity(0)) - {loop_cpu}
+    if others:
+        os.sched_setaffinity(0, others)
+
+
 class Telemetry:
     """A role's telemetry publisher, or a stand-in that does nothing when the run has none."""
 

@@ -46,6 +46,7 @@ def main(argv: list[str] | None = None) -> int:
 
             prio = max(1, cfg.rt_priority - 1) if cfg.rt_priority else None
             log.info("real-time setup:\n%s", format_setup(setup_realtime(priority=prio, cpu=cfg.plant_cpu)))
+            sys.setswitchinterval(50e-6)  # telemetry's sender thread gives the GIL back quickly
         emit(event="ready", nodes=[n.node_id for n in plant.nodes], fmu=plant.fmu_path)
         plant.serve()
     except Terminated as exc:

@@ -22,12 +22,15 @@ from hil import canopen_schedule as cs
 from hil.bus import BusConfig, open_bus, recv_spin
 from hil.config import RunConfig
 from hil.record import PLANT_DTYPE
-from hil.role import Telemetry
+from hil.role import Telemetry, helpers_off_loop_cpu
 
 from .drive import (BOOTUP, EMCY_HEARTBEAT, EMCY_PDO_LENGTH, NMT_START, NMT_STOP, OPERATIONAL,
                     STOPPED, DriveNode)
 
 log = logging.getLogger("hil.plant")
+
+SYNC_LEAD_S = 30e-6   # realtime: start polling this long before a SYNC is due
+SYNC_LATE_S = 50e-6  # and poll until this long after, then block
 
 
 class Plant:
@@ -62,6 +65,7 @@ class Plant:
         self.t = 0.0
         self._rpdo_fresh = False
         self._last_sync_ts: float | None = None
+        self._resolution = cfg.plant_parameter_values().get("encoder_resolution", 0.5e-6)
         self._outputs = None
         self._heartbeat_due = 0.0
         self._consumer_seen: dict[int, float] = {}
@@ -86,6 +90,7 @@ class Plant:
         self._outputs = self._fmu.read()
         self._latch()
         if self.telemetry is None:
+            helpers_off_loop_cpu(self.cfg, self.cfg.plant_cpu)
             self.telemetry = Telemetry(self.cfg, "plant")
             self.publish = self.telemetry.push
         for node in self.nodes:
@@ -109,10 +114,24 @@ class Plant:
         if self.cfg.bus.get("interface") == "virtual":
             self.spin_s = 0.0  # threads of one process: polling only fights for the GIL
         spin = 0.0
+        anticipate = self.cfg.mode == "realtime" and self.cfg.bus.get("interface") != "virtual"
+        period = self.cfg.period
         while not self.stop_requested:
-            msg = recv_spin(bus, 0.05, spin)
-            # poll for the next frame of the cycle once the cycle is running; sleep otherwise
-            spin = self.spin_s if msg is not None and msg.arbitration_id in self._cyclic_ids else 0.0
+            if anticipate and self._last_sync_ts is not None:
+                # Realtime: sleep until just before the next SYNC is due, then poll for it. That
+                # saves a wake-up (35-50 µs here) in the cycle's critical path, and costs only the
+                # poll window of CPU, which the logger on the same core needs. The receive
+                # timestamps are wall-clock (CLOCK_REALTIME) seconds.
+                now = time.time()
+                due = self._last_sync_ts + period
+                if now < due - SYNC_LEAD_S:
+                    msg = bus.recv(due - SYNC_LEAD_S - now)
+                else:
+                    msg = recv_spin(bus, 0.05, max(0.0, due + SYNC_LATE_S - now))
+            else:
+                msg = recv_spin(bus, 0.05, spin)
+                # poll for the next frame of the cycle once the cycle is running; sleep otherwise
+                spin = self.spin_s if msg is not None and msg.arbitration_id in self._cyclic_ids else 0.0
             if msg is not None:
                 self.on_frame(msg.arbitration_id, msg.data, msg.timestamp)
             now = time.monotonic()
@@ -229,7 +248,7 @@ class Plant:
     def _latch(self) -> None:
         enc_x, enc_y, x, y, vx, vy = self._outputs[:6]
         self._enc = (enc_x, enc_y)
-        res = self.cfg.plant_parameter_values().get("encoder_resolution", 0.5e-6)
+        res = self._resolution
         for axis, (node, local) in self.axis_node.items():
             node.position[local] = self._enc[axis]
             node.velocity[local] = int(round((vx, vy)[axis] / res))
