@@ -28,7 +28,7 @@ class ControllerRole:
         self.bus = open_bus(BusConfig(**cfg.bus)) if bus is None else bus
         self.master = DriveMaster(self.bus, self.profile, cfg.period, heartbeat_ms=cfg.heartbeat_ms,
                                   consumer_timeout_ms=cfg.consumer_timeout_ms)
-        self.core = ControllerCore(cfg.controller, cfg.contour, cfg.period)
+        self.core = ControllerCore(cfg.controller, cfg.contour, cfg.period, gain_scale=cfg.gain_scale)
         helpers_off_loop_cpu(cfg, cfg.controller_cpu)
         self.telemetry = Telemetry(cfg, "controller")
         self.cyclic = CyclicMaster(self.bus, self.profile, self.core, cfg.cycles, spin_s=cfg.poll_us * 1e-6,

@@ -15,8 +15,8 @@ from .laws import get_law
 
 class ControllerCore:
     def __init__(self, controller: str, contour: str, period: float,
-                 encoder_resolution: float = ENCODER_RESOLUTION_M):
-        self.law = get_law(controller)
+                 encoder_resolution: float = ENCODER_RESOLUTION_M, gain_scale: float = 1.0):
+        self.law = get_law(controller, gain_scale)
         self.contour = get_contour(contour)
         self.Ts = period
         self.resolution = encoder_resolution

@@ -176,8 +176,156 @@ def format_lockstep(results: dict) -> str:
     return "\n".join(lines)
 
 
+# -- the real-time loop ---------------------------------------------------------------------
+def _realtime(out: Path, cycles: int, telemetry: bool, port: int = 17690) -> tuple[dict, np.ndarray]:
+    from . import run as hilrun
+    from .config import RunConfig
+
+    cfg = RunConfig(duration=cycles * 0.0002, mode="realtime", rt_priority=80, controller_cpu=1, plant_cpu=0,
+                    telemetry_hub=f"tcp/127.0.0.1:{port}" if telemetry else None)
+    cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
+    idx = hilrun.run(cfg, out, busload)
+    return idx, np.load(out / "controller.npy")
+
+
+def _pct(a) -> dict:
+    a = np.asarray(a, float)
+    return {"p50_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99))}
+
+
+def cpu_budget(n: int = 20000) -> dict:
+    """Per-cycle costs measured one by one in this process [µs]: control law, FMU step, telemetry push."""
+    from controller_rt.core import ControllerCore
+    from plant_fmu.fmu import GantryFMU
+
+    from .reference import resolve_fmu
+    from .config import RunConfig
+
+    out = {}
+    core = ControllerCore("dcarc", "circle", 2e-4)
+    t = np.zeros(n)
+    for k in range(n):
+        t0 = time.perf_counter_ns()
+        core.step(k, k, -k)
+        t[k] = time.perf_counter_ns() - t0
+    out["control_law"] = _pct(t / 1e3)
+    with GantryFMU(resolve_fmu(RunConfig())) as fmu:
+        for k in range(n):
+            t0 = time.perf_counter_ns()
+            fmu.set_inputs(0.1, 0.1, 0.0, 0.0)
+            fmu.do_step(2e-4)
+            fmu.read()
+            t[k] = time.perf_counter_ns() - t0
+    out["fmu_step"] = _pct(t / 1e3)
+    from . import telemetry as tm
+
+    ep = "tcp/127.0.0.1:17691"
+    with tm.session("router", [ep]) as router, tm.session("client", [ep]) as client:
+        pub = tm.Publisher(client, "bench", "controller")
+        row = (0, 0.0, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (0.0,) * 8, 0, 0, 0, 0, 0)
+        for k in range(n):
+            t0 = time.perf_counter_ns()
+            pub.push(row)
+            t[k] = time.perf_counter_ns() - t0
+            if k % 50 == 0:
+                time.sleep(0.0002 * 50 / 50)  # paced like a 5 kHz loop in 50-sample batches
+        pub.close()
+    out["telemetry_push"] = _pct(t / 1e3)
+    return out
+
+
+def bench_timing(out: Path, cycles: int = 10000, console=None) -> dict:
+    from .timing import CyclictestMissing, ratios, run_cyclictest, wake_percentiles
+
+    say = console.print if console else print
+    res: dict = {}
+    say("timing bench: realtime run with telemetry ...")
+    idx, c = _realtime(out / "realtime", cycles, telemetry=True)
+    say("timing bench: realtime run without telemetry ...")
+    idx0, c0 = _realtime(out / "realtime-no-telemetry", cycles, telemetry=False)
+    ours = wake_percentiles(c["wake_ns"])
+    res["ours"] = {"wake": ours, "timing": idx["timing"]}
+    try:
+        say("timing bench: cyclictest ...")
+        cyc = run_cyclictest(period_us=200, loops=cycles, priority=80)
+        res["cyclictest"] = cyc
+        res["wake_ratio"] = ratios(ours, cyc)
+    except (CyclictestMissing, RuntimeError) as exc:
+        res["cyclictest"] = {"error": str(exc)}
+    res["telemetry_cost"] = {
+        "sync_to_rpdo_with": _pct(c["sync_to_rpdo_ns"] / 1e3),
+        "sync_to_rpdo_without": _pct(c0["sync_to_rpdo_ns"] / 1e3),
+        "overruns_with": int(c["overrun"].sum()), "overruns_without": int(c0["overrun"].sum())}
+    say("timing bench: per-cycle CPU budget ...")
+    budget = cpu_budget()
+    budget["can_send_receive"] = _pct((c["sync_to_rpdo_ns"] - c["compute_ns"]) / 1e3)
+    budget["law_and_rpdo_send"] = _pct(c["compute_ns"] / 1e3)
+    used = sum(budget[k]["p50_us"] for k in ("law_and_rpdo_send", "can_send_receive", "telemetry_push"))
+    budget["idle_controller"] = {"p50_us": 200.0 - used}
+    res["cpu_budget_us"] = budget
+    _histogram(out / "wake_histogram.png", c["wake_ns"] / 1e3, res.get("cyclictest"))
+    return res
+
+
+def _histogram(path: Path, ours_us: np.ndarray, cyc: dict | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    bins = np.logspace(-2, 4, 120)
+    ax.hist(np.maximum(ours_us, 0.011), bins=bins, histtype="step", label="hil controller loop (wake lateness)")
+    if cyc and "histogram" in cyc:
+        h = np.asarray(cyc["histogram"], float)
+        us = np.arange(h.size) + 0.5
+        ax.hist(us, bins=bins, weights=h, histtype="step", label="cyclictest -m -p 80 -i 200")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("wake lateness [µs]")
+    ax.set_ylabel("cycles")
+    ax.legend(fontsize=8)
+    ax.set_title("Wake lateness at 0.2 ms, same machine, same invocation")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def format_timing(r: dict) -> str:
+    w = r["ours"]["wake"]
+    lines = ["| wake lateness [µs] | p50 | p99 | p99.9 | max |", "|---|---|---|---|---|",
+             f"| hil controller loop | {w['p50_us']:.1f} | {w['p99_us']:.1f} | {w['p999_us']:.1f} | {w['max_us']:.1f} |"]
+    cyc = r.get("cyclictest", {})
+    if "p50_us" in cyc:
+        lines.append(f"| cyclictest | {cyc['p50_us']:.1f} | {cyc['p99_us']:.1f} | {cyc['p999_us']:.1f} | {cyc['max_us']:.1f} |")
+        ra = r["wake_ratio"]
+        fmt = lambda v: "–" if v is None else f"{v:.2f}"
+        lines.append(f"| ratio ours / cyclictest | {fmt(ra.get('p50_us'))} | {fmt(ra.get('p99_us'))} | "
+                     f"{fmt(ra.get('p999_us'))} | {fmt(ra.get('max_us'))} |")
+    else:
+        lines.append(f"| cyclictest | {cyc.get('error', 'not run')} | | | |")
+    t = r["ours"]["timing"]
+    lines += ["", "| SYNC period | mean µs | |jitter| p50 | p99 | p99.9 | max | overruns | plant deadline misses |",
+              "|---|---|---|---|---|---|---|---|",
+              f"| hil, 0.2 ms, plant + logger | {t['period_mean_us']:.3f} | {t['jitter_p50_us']:.1f} | "
+              f"{t['jitter_p99_us']:.1f} | {t['jitter_p999_us']:.1f} | {t['jitter_max_us']:.1f} | {t['overruns']} | "
+              f"{t['deadline_misses']} |"]
+    tc = r["telemetry_cost"]
+    lines += ["", "| SYNC to RPDO [µs] | p50 | p99 | overruns |", "|---|---|---|---|",
+              f"| with telemetry | {tc['sync_to_rpdo_with']['p50_us']:.1f} | {tc['sync_to_rpdo_with']['p99_us']:.1f} | {tc['overruns_with']} |",
+              f"| without telemetry | {tc['sync_to_rpdo_without']['p50_us']:.1f} | {tc['sync_to_rpdo_without']['p99_us']:.1f} | {tc['overruns_without']} |"]
+    b = r["cpu_budget_us"]
+    lines += ["", "| per-cycle budget [µs] | p50 | p99 |", "|---|---|---|"]
+    for k in ("control_law", "law_and_rpdo_send", "can_send_receive", "telemetry_push", "fmu_step", "idle_controller"):
+        v = b[k]
+        lines.append(f"| {k.replace('_', ' ')} | {v['p50_us']:.1f} | {v.get('p99_us', float('nan')):.1f} |")
+    return "\n".join(lines)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lockstep", action="store_true", help="lockstep cycles/s per transport vs raw ping-pong")
+    p.add_argument("--timing", action="store_true",
+                   help="the 0.2 ms loop beside cyclictest, telemetry's cost, the per-cycle CPU budget (root)")
     p.add_argument("--cycles", type=int, default=5000)
     p.add_argument("--out", default="results/bench")
 
@@ -190,10 +338,16 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     report: dict = {"machine": _machine(), "date": time.strftime("%Y-%m-%d")}
     md = [f"# hil bench, {report['date']}, {report['machine']}", ""]
+    if not (args.lockstep or args.timing):
+        args.lockstep = args.timing = True
     if args.lockstep:
         report["lockstep"] = bench_lockstep(out, cycles=args.cycles, console=console)
         md += ["## Lockstep over each transport", "", format_lockstep(report["lockstep"]), ""]
-    (out / "bench.json").write_text(json.dumps(report, indent=2) + "\n")
+    if args.timing:
+        report["timing"] = bench_timing(out, cycles=max(args.cycles, 10000), console=console)
+        md += ["## The 0.2 ms real-time loop", "", format_timing(report["timing"]), "",
+               "![wake histogram](wake_histogram.png)", ""]
+    (out / "bench.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
     (out / "bench.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0

@@ -19,6 +19,8 @@ def _add_case_arguments(p: argparse.ArgumentParser, single: bool = True) -> None
     p.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version of our FMU (default 2)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="override a plant FMU parameter, repeatable (e.g. --param cog1_x=0)")
+    p.add_argument("--rescale-gains", action="store_true",
+                   help="scale the paper's gains (tuned for 0.2 ms) to the period: bandwidth x 0.2 ms / period")
     p.add_argument("--out", required=True, help="output directory")
 
 
@@ -46,6 +48,7 @@ def _config(args) -> RunConfig:
         fmi_version=args.fmi,
         plant_parameters=_parse_params(args.param),
         out=args.out,
+        gain_scale=(0.0002 / args.period) if getattr(args, "rescale_gains", False) else 1.0,
     ).validate()
 
 
@@ -233,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_decode)
 
     for name, module, func, text in (
+            ("study", "study", lambda a: __import__("hil.study").study.run(a), "hil study period: contour error against the period"),
             ("logger", "logger", cmd_logger, "record a run's telemetry to MCAP, then indexes.json and report.md"),
             ("report", "report", cmd_report, "recompute indexes.json, report.md and plots from a recording"),
             ("monitor", "monitor", cmd_monitor, "live terminal view of the current or a named run")):

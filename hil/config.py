@@ -60,6 +60,9 @@ class RunConfig:
     fmi_version: int = 2
     plant_parameters: dict[str, float] = field(default_factory=dict)
     out: str | None = None
+    # Bandwidth scale of the paper's gains (controller_rt.laws.gains.rescaled); the paper's gains
+    # are for Ts = 0.2 ms, `--rescale-gains` sets 0.2 ms / period.
+    gain_scale: float = 1.0
     # The bus (see hil.bus.BusConfig): interface, channel, fd, and the physical bitrates the
     # schedule is checked against.
     bus: dict[str, Any] = field(default_factory=dict)

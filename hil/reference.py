@@ -49,7 +49,7 @@ def run_reference(cfg: RunConfig, progress: Callable[[int], None] | None = None,
 
     cfg.validate()
     n, Ts = cfg.cycles, cfg.period
-    core = ControllerCore(cfg.controller, cfg.contour, Ts)
+    core = ControllerCore(cfg.controller, cfg.contour, Ts, gain_scale=cfg.gain_scale)
     disturbance = cfg.experiment_set.disturbance
     rows = np.zeros(n, CYCLE_DTYPE)
     cmd_prev = (0, 0)

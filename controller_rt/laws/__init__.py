@@ -9,7 +9,7 @@ from typing import Any, Callable
 
 from .arc import AdaptiveState, arc_step
 from .dcarc import dcarc_step
-from .gains import ArcGains, DcarcGains, PidGains
+from .gains import ArcGains, DcarcGains, PidGains, rescaled
 from .pid import PidState, pid_step
 
 
@@ -32,8 +32,14 @@ LAWS = {
 }
 
 
-def get_law(name: str) -> Law:
+def get_law(name: str, gain_scale: float = 1.0) -> Law:
+    """The law by name; `gain_scale` != 1 rescales its bandwidth (see gains.rescaled)."""
     try:
-        return LAWS[name]
+        law = LAWS[name]
     except KeyError:
         raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(LAWS)}") from None
+    if gain_scale != 1.0:
+        from dataclasses import replace
+
+        law = replace(law, gains=rescaled(law.gains, gain_scale))
+    return law

@@ -40,3 +40,23 @@ class DcarcGains(ArcGains):
 
     K_eps: tuple[float, float] = (5000.0, 5000.0)
     Ka: tuple[float, float] = (10000.0, 10000.0)
+
+
+def rescaled(gains, r: float):
+    """The gains of a loop whose bandwidth is r times the paper's (r = 0.2 ms / Ts when the period
+    grows): with closed-loop poles at r times their frequencies, a gain multiplying the n-th
+    integral of the error scales as r^(n+1) relative to the derivative term. PID: Kp r^2, Ki r^3,
+    Kd r. ARC/DCARC: s = eps' + Lambda eps with Lambda r, Ks r (so Ks Lambda ~ r^2), K_eps r^2;
+    Ka and the adaptation rates Gamma are left as they are.
+    """
+    from dataclasses import replace
+
+    if r == 1.0:
+        return gains
+    if isinstance(gains, PidGains):
+        return replace(gains, Kp=tuple(k * r * r for k in gains.Kp), Ki=tuple(k * r ** 3 for k in gains.Ki),
+                       Kd=tuple(k * r for k in gains.Kd))
+    out = replace(gains, Lambda=tuple(v * r for v in gains.Lambda), Ks=tuple(v * r for v in gains.Ks))
+    if isinstance(gains, DcarcGains):
+        out = replace(out, K_eps=tuple(v * r * r for v in gains.K_eps))
+    return out
