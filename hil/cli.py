@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from pathlib import Path
 
@@ -133,54 +134,6 @@ def cmd_run(args) -> int:
     return 0
 
 
-def cmd_bench(args) -> int:
-    from . import bench
-
-    return bench.run(args)
-
-
-def cmd_vcan_test(args) -> int:
-    from . import vcan
-
-    return vcan.run(args)
-
-
-def cmd_decode(args) -> int:
-    from . import decode
-
-    return decode.run(args)
-
-
-def cmd_logger(args) -> int:
-    from . import logger
-
-    return logger.run(args)
-
-
-def cmd_report(args) -> int:
-    from . import report
-
-    return report.run(args)
-
-
-def cmd_monitor(args) -> int:
-    from . import monitor
-
-    return monitor.run(args)
-
-
-def cmd_build_fmu(args) -> int:
-    from plant_fmu import build
-
-    return build.run(args)
-
-
-def cmd_busload(args) -> int:
-    from . import busload
-
-    return busload.run(args)
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -217,46 +170,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="realtime loop: absolute deadlines (default), or the deliberately naive sleep(Ts)")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("bench", help="benchmarks: figures, not pass/fail")
-    from . import bench
-
-    bench.add_arguments(p)
-    p.set_defaults(func=cmd_bench)
-
-    p = sub.add_parser("vcan-test", help="run the tests marked vcan on a real vcan0 (natively or in a VM)")
-    from . import vcan
-
-    vcan.add_arguments(p)
-    p.set_defaults(func=cmd_vcan_test)
-
-    p = sub.add_parser("decode", help="decode a CAN capture (candump -l) into per-cycle counts and commands")
-    from . import decode
-
-    decode.add_arguments(p)
-    p.set_defaults(func=cmd_decode)
-
-    for name, module, func, text in (
-            ("study", "study", lambda a: __import__("hil.study").study.run(a), "hil study period: contour error against the period"),
-            ("logger", "logger", cmd_logger, "record a run's telemetry to MCAP, then indexes.json and report.md"),
-            ("report", "report", cmd_report, "recompute indexes.json, report.md and plots from a recording"),
-            ("monitor", "monitor", cmd_monitor, "live terminal view of the current or a named run")):
+    # commands whose module has add_arguments(parser) and run(args)
+    for name, module, text in (
+            ("bench", "hil.bench", "benchmarks: figures, not pass/fail"),
+            ("study", "hil.study", "hil study period: contour error against the period"),
+            ("vcan-test", "hil.vcan", "run the tests marked vcan on a real vcan0 (natively or in a VM)"),
+            ("decode", "hil.decode", "decode a CAN capture (candump -l) into per-cycle counts and commands"),
+            ("logger", "hil.logger", "record a run's telemetry to MCAP, then indexes.json and report.md"),
+            ("report", "hil.report", "recompute indexes.json, report.md and plots from a recording"),
+            ("monitor", "hil.monitor", "live terminal view of the current or a named run"),
+            ("build-fmu", "plant_fmu.build", "build the gantry FMUs (FMI 2.0 and 3.0) into the cache"),
+            ("busload", "hil.busload", "worst-case bus time of one cycle's CANopen frames")):
+        mod = importlib.import_module(module)
         p = sub.add_parser(name, help=text)
-        import importlib
-
-        importlib.import_module(f"hil.{module}").add_arguments(p)
-        p.set_defaults(func=func)
-
-    p = sub.add_parser("build-fmu", help="build the gantry FMUs (FMI 2.0 and 3.0) into the cache")
-    from plant_fmu import build
-
-    build.add_arguments(p)
-    p.set_defaults(func=cmd_build_fmu)
-
-    p = sub.add_parser("busload", help="worst-case bus time of one cycle's CANopen frames")
-    from . import busload
-
-    busload.add_arguments(p)
-    p.set_defaults(func=cmd_busload)
+        mod.add_arguments(p)
+        p.set_defaults(func=mod.run)
     return parser
 
 

@@ -16,15 +16,17 @@ COLORS = {"pid": "tab:red", "arc": "tab:blue", "dcarc": "tab:green"}
 LABELS = {"pid": "C1 PID", "arc": "C2 ARC", "dcarc": "C3 DCARC"}
 
 
-def contour_xy(path: Path, contour: str, traces: dict[str, dict], magnify: float = 1000.0) -> None:
-    """X-Y plot: desired contour and each controller's actual one, normal error magnified."""
+def contour_xy(path: Path, contour: str, traces: dict[str, dict], magnify: float = 1000.0,
+               title: str | None = None) -> None:
+    """X-Y plot: desired contour and each trace's actual one (t, eps_c), normal error magnified."""
     c = get_contour(contour)
     fig, ax = plt.subplots(figsize=(6, 6))
     ph = np.linspace(0, 2 * math.pi, 800)
     ax.plot(c.a * np.sin(ph), -c.b * np.cos(ph) + c.b, "k--", lw=1, label="desired")
     for name, tr in traces.items():
-        t, ec = tr["t"], tr["eps_c"]
-        al = np.array([c.sample(s).alpha for s in t])
+        step = max(1, tr["t"].size // 20000)
+        t, ec = tr["t"][::step], tr["eps_c"][::step]
+        al = np.array([c.sample(float(s)).alpha for s in t])
         xd = c.a * np.sin(c.w * t)
         yd = -c.b * np.cos(c.w * t) + c.b
         ax.plot(xd - np.sin(al) * ec * magnify, yd + np.cos(al) * ec * magnify,
@@ -32,7 +34,7 @@ def contour_xy(path: Path, contour: str, traces: dict[str, dict], magnify: float
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"{contour}: X-Y contour, set 1 (contour error magnified {magnify:g}x)")
+    ax.set_title(title or f"{contour}: X-Y contour, set 1 (contour error magnified {magnify:g}x)")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

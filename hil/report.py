@@ -193,49 +193,17 @@ def _plt():
 
 
 def plot_xy(path: Path, contour: str, cycles: np.ndarray, label: str, magnify: float = 1000.0) -> None:
-    """Desired contour and the actual one with the normal error magnified (as hil.plots.contour_xy)."""
-    from .contours import get_contour
+    """Desired contour and the actual one with the normal error magnified."""
+    from .plots import contour_xy
 
-    plt = _plt()
-    c = get_contour(contour)
-    fig, ax = plt.subplots(figsize=(6, 6))
-    ph = np.linspace(0, 2 * math.pi, 800)
-    ax.plot(c.a * np.sin(ph), -c.b * np.cos(ph) + c.b, "k--", lw=1, label="desired")
-    t, ec = cycles["t"], cycles["eps_c"]
-    step = max(1, t.size // 20000)
-    t, ec = t[::step], ec[::step]
-    al = np.array([c.sample(float(s)).alpha for s in t])
-    xd = c.a * np.sin(c.w * t)
-    yd = -c.b * np.cos(c.w * t) + c.b
-    ax.plot(xd - np.sin(al) * ec * magnify, yd + np.cos(al) * ec * magnify, color="tab:blue", lw=0.8,
-            label=label)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(f"{contour}: X-Y contour (contour error magnified {magnify:g}x)")
-    ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    contour_xy(path, contour, {label: {"t": cycles["t"], "eps_c": cycles["eps_c"]}}, magnify,
+               title=f"{contour}: X-Y contour (contour error magnified {magnify:g}x)")
 
 
 def plot_error(path: Path, cycles: np.ndarray, title: str) -> None:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(8, 3))
-    t, ec = cycles["t"], cycles["eps_c"] * 1e6
-    ax.plot(t, ec, lw=0.6, color="tab:blue")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("εc [µm]")
-    settled = t >= 0.5
-    if np.any(settled):
-        lim = max(5.0, float(np.percentile(np.abs(ec[settled]), 99.9)) * 1.3)
-        ax.set_ylim(-lim, lim)
-        title += " (y range set by t ≥ 0.5 s)"
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    from .plots import contour_error
+
+    contour_error(path, title, {"run": {"t": cycles["t"], "eps_c": cycles["eps_c"]}})
 
 
 def plot_commands(path: Path, cycles: np.ndarray, title: str) -> None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 from pathlib import Path
@@ -84,6 +85,45 @@ def config_from_args(args) -> RunConfig:
     if not cfg.bus:
         cfg.bus = BusConfig().to_dict()
     return cfg.validate()
+
+
+def run_role(name: str, args, start, finish, errors: tuple) -> int:
+    """The frame both role processes share: configuration, signals, one-line errors, records.
+
+    `start(cfg, keep)` builds the role, stores it in `keep["role"]` as soon as it exists, and runs
+    it; `finish(cfg, role, rc)` saves what it recorded, also after an error or a signal. Exit codes:
+    0 done, 2 bad configuration, 3 an error of the role (`errors`), 143 stopped by a signal."""
+    from .bus import BusError
+
+    setup_logging(name)
+    try:
+        cfg = config_from_args(args)
+    except (ConfigError, BusError, ValueError) as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
+    install_signal_handlers()
+    keep: dict = {}
+    rc = 0
+    try:
+        start(cfg, keep)
+    except Terminated as exc:
+        print(f"{name}: stopped by {exc}", file=sys.stderr)
+        rc = 143
+    except errors as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        rc = 3
+    finally:
+        if "role" in keep:
+            finish(cfg, keep["role"], rc)
+    return rc
+
+
+def exit_now(code: int) -> None:
+    """Leave without the interpreter's teardown (slow with zenoh and numpy loaded): by now the
+    record is saved and the bus closed, and a supervisor is waiting for us."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def save_record(out: str | None, name: str, rows: np.ndarray) -> Path | None:
