@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 POLL_S = 0.005
 TERM_GRACE_S = 0.08  # SIGTERM, then SIGKILL: the survivors are gone within 100 ms of a death
 READY_TIMEOUT_S = 60.0
-LOGGER_GRACE_S = 30.0  # to drain, close the recording and write the report
+LOGGER_GRACE_S = 120.0  # to drain, close the recording and write the report (slow under emulation)
 
 
 class RunError(RuntimeError):
