@@ -69,6 +69,7 @@ class ControllerRole:
             tel.event("fault", error=str(exc))
             raise
         finally:
+            self.master.cycles_done = self.cyclic.last_k + 1
             if booted or not clean:
                 try:
                     self.master.shutdown(verify=clean)

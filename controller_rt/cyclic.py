@@ -40,10 +40,14 @@ class CyclicMaster:
         # polling pays across processes; between threads of one process it only fights for the GIL
         self.spin_s = 0.0 if type(bus).__name__ == "VirtualBus" else spin_s
         self.rows = np.zeros(cycles, CONTROLLER_DTYPE)
-        self.k = 0
+        self.k = 0  # rows recorded
+        self.last_k = -1  # cycle index of the last SYNC sent
         self.counts = {"late_tpdo": 0, "stale_tpdo": 0, "emcy": 0, "overruns": 0, "unexpected": 0}
         self.tpdo_ids = set(profile.tpdo_cob_ids)
-        self._sync = can.Message(arbitration_id=cs.SYNC, data=b"", is_extended_id=False)
+        fd = isinstance(profile, cs.FdProfile)  # the FD profile's SYNC is an FD frame too (hil.busload)
+        self._sync = can.Message(arbitration_id=cs.SYNC, data=b"\x01", is_extended_id=False,
+                                 is_fd=fd, bitrate_switch=fd)
+        self._sync_data = [bytes([cs.sync_counter(k)]) for k in range(cs.SYNC_COUNTER_OVERFLOW)]
         self._n_tpdo = len(profile.tpdo_cob_ids)
         self._rpdo_msgs: dict[int, can.Message] = {}
         self.publish = publish  # telemetry push(row), never blocking; None for no telemetry
@@ -109,8 +113,10 @@ class CyclicMaster:
             if self.stop_requested:
                 break
             self.k = k
+            sync.data = self._sync_data[k % cs.SYNC_COUNTER_OVERFLOW]
             t_sync = time.monotonic_ns()
             bus.send(sync)
+            self.last_k = k
             if not self._receive_tpdos(t_sync + timeout_ns, enc):
                 raise CyclicError(f"cycle {k}: no TPDO from the drives within {self.tpdo_timeout:g} s of SYNC")
             t0 = time.monotonic_ns()
@@ -150,8 +156,10 @@ class CyclicMaster:
             if k >= n_ticks:
                 break
             deadline = clock.deadline_ns  # the next SYNC's deadline
+            sync.data = self._sync_data[k % cs.SYNC_COUNTER_OVERFLOW]
             t_sync = time.monotonic_ns()
             bus.send(sync)
+            self.last_k = k
             on_time = self._receive_tpdos(min(t_sync + period_ns, deadline) - margin_ns, enc)
             t0 = time.monotonic_ns()
             if on_time:

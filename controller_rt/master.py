@@ -69,6 +69,7 @@ class DriveMaster:
             self.network.add_node(node)
             self.nodes.append(node)
         self._heartbeat_task = None
+        self.cycles_done = 0  # set by the cyclic path: the shutdown SYNC carries the next counter
 
     # -- notifier on/off: canopen's reception thread runs only during boot and shutdown -------
     def attach(self) -> None:
@@ -145,6 +146,8 @@ class DriveMaster:
         if device_type & 0xFFFF != CIA402_DEVICE_TYPE:
             raise BootError(f"node {node.id}: device type 0x{device_type:08X} is not a CiA 402 drive")
         us = int(round(self.period * 1e6))
+        # 0x1019 may only change while 0x1006 is 0 (CiA 301), so it goes first
+        self._sdo_write(node, 0x1019, 0, "B", cs.SYNC_COUNTER_OVERFLOW, "synchronous counter overflow value")
         self._sdo_write(node, 0x1006, 0, "I", us, "communication cycle period [µs]")
         value, exp = period_exponent(self.period)
         self._sdo_write(node, 0x60C2, 1, "B", value, "interpolation time period value")
@@ -204,7 +207,9 @@ class DriveMaster:
         for cob_id, data in self.profile.encode_rpdo(State402.CW_SHUTDOWN, 0, 0):
             self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False,
                                       is_fd=len(data) > 8, bitrate_switch=len(data) > 8))
-        self.bus.send(can.Message(arbitration_id=cs.SYNC, data=b"", is_extended_id=False))
+        fd = isinstance(self.profile, cs.FdProfile)
+        self.bus.send(can.Message(arbitration_id=cs.SYNC, data=bytes([cs.sync_counter(self.cycles_done)]),
+                                  is_extended_id=False, is_fd=fd, bitrate_switch=fd))
         problems = []
         if verify:
             self.attach()

@@ -161,18 +161,21 @@ class Frame:
     fd: bool
 
 
+SYNC_BYTES = 1  # the SYNC carries its counter, so a drive knows which cycle it is in
+
+
 def cycle_frames(profile: str, n_axes: int = 2) -> list[Frame]:
     """The frames one control cycle puts on the bus.
 
-    ``classical``: SYNC (0 B); per axis (node 1..n) one RPDO1 (controlword U16 + target torque
+    ``classical``: SYNC (1 B: the synchronous counter, CiA 301 0x1019); per axis (node 1..n) one RPDO1 (controlword U16 + target torque
     I16 = 4 B) and one TPDO1 (statusword U16 + position actual I32 = 6 B).
-    ``fd``: SYNC (0 B); one RPDO carrying all axes (4 B each) and one TPDO carrying all axes
+    ``fd``: SYNC (1 B, counter); one RPDO carrying all axes (4 B each) and one TPDO carrying all axes
     (6 B each), sent by/to node 1, payload rounded up to a valid FD length.
     """
     if n_axes < 1:
         raise ValueError(f"n_axes must be >= 1, not {n_axes}")
     if profile == "classical":
-        frames = [Frame("SYNC", 0x080, 0, False)]
+        frames = [Frame("SYNC", 0x080, SYNC_BYTES, False)]
         for node in range(1, n_axes + 1):
             frames.append(Frame(f"RPDO1 node {node}", 0x200 + node, 4, False))
         for node in range(1, n_axes + 1):
@@ -180,7 +183,7 @@ def cycle_frames(profile: str, n_axes: int = 2) -> list[Frame]:
         return frames
     if profile == "fd":
         return [
-            Frame("SYNC", 0x080, 0, True),
+            Frame("SYNC", 0x080, SYNC_BYTES, True),
             Frame(f"RPDO1 node 1 ({n_axes} axes)", 0x201, fd_length(4 * n_axes), True),
             Frame(f"TPDO1 node 1 ({n_axes} axes)", 0x181, fd_length(6 * n_axes), True),
         ]

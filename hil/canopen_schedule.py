@@ -51,6 +51,20 @@ SDO_TX_BASE = 0x580   # server -> client (drive answers)
 SDO_RX_BASE = 0x600   # client -> server (master requests)
 HEARTBEAT_BASE = 0x700
 
+# CiA 301 0x1019 synchronous counter overflow value: the SYNC carries a counter 1..240, so a drive
+# that misses a SYNC knows it did, and which cycle the next one opens.
+SYNC_COUNTER_OVERFLOW = 240
+
+
+def sync_counter(k: int) -> int:
+    """The counter byte of the SYNC of cycle k (k = 0 carries 1)."""
+    return k % SYNC_COUNTER_OVERFLOW + 1
+
+
+def syncs_missed(k_expected: int, counter: int) -> int:
+    """How many SYNCs were lost before one carrying `counter`, when cycle k_expected was due."""
+    return (counter - sync_counter(k_expected)) % SYNC_COUNTER_OVERFLOW
+
 _STD_MASK = 0x7FF
 
 

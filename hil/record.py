@@ -64,12 +64,11 @@ PLANT_DTYPE = np.dtype([
 
 
 def merge_roles(controller: np.ndarray, plant: np.ndarray) -> np.ndarray:
-    """CYCLE_DTYPE rows for the cycles both roles recorded, joined by SYNC order.
-
-    The i-th SYNC the controller sent is the i-th the plant saw; `k` is the controller's tick
-    index, which skips where a real-time loop had to drop ticks."""
-    n = min(controller.size, plant.size)
-    c, p = controller[:n], plant[:n]
+    """CYCLE_DTYPE rows for the cycles both roles recorded, joined on the cycle index k (the plant
+    knows k from the SYNC counter, also after missing a SYNC)."""
+    _, ic, ip = np.intersect1d(controller["k"], plant["k"], assume_unique=True, return_indices=True)
+    c, p = controller[ic], plant[ip]
+    n = c.size
     out = np.zeros(n, CYCLE_DTYPE)
     for name in CYCLE_DTYPE.names:
         # the controller's view (k, t, counts received, commands) wins; the plant adds the truth

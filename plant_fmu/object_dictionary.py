@@ -49,6 +49,12 @@ def tpdo_mapping(n_axes: int) -> list[int]:
 def load_od(node_id: int, n_axes: int = 1, eds: str | Path = EDS_PATH):
     """The object dictionary of a drive node with `n_axes` axes (1 or 2)."""
     od = canopen.import_od(str(eds), node_id)
+    if 0x1019 not in od:
+        var = ODVariable("Synchronous counter overflow value", 0x1019)
+        var.data_type = canopen.objectdictionary.UNSIGNED8
+        var.access_type = "rw"
+        var.default = 0
+        od.add_object(var)
     if n_axes == 2:
         for index in AXIS_OBJECTS:
             if index not in od:

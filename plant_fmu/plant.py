@@ -58,10 +58,12 @@ class Plant:
         self._bus = bus
         self._fmu = fmu
         self.stop_requested = False
-        self.counts = {"late_rpdo": 0, "bad_length": 0, "unknown_cob_id": 0, "sdo_aborts": 0, "syncs_ignored": 0}
+        self.counts = {"late_rpdo": 0, "bad_length": 0, "unknown_cob_id": 0, "sdo_aborts": 0, "syncs_ignored": 0,
+                       "syncs_missed": 0}
         self.unknown_ids: set[int] = set()
         self.rows = np.zeros(max(cfg.cycles, 1) + 16, PLANT_DTYPE)
-        self.k = 0
+        self.k = 0  # cycle index the next SYNC opens
+        self.n = 0  # rows recorded
         self.t = 0.0
         self._rpdo_fresh = False
         self._last_sync_ts: float | None = None
@@ -144,7 +146,7 @@ class Plant:
 
     def on_frame(self, cob_id: int, data, timestamp: float) -> None:
         if cob_id == cs.SYNC:
-            self.on_sync(timestamp)
+            self.on_sync(timestamp, data[0] if len(data) == 1 else None)
         elif cob_id in self.rpdo_ids:
             self.on_rpdo(cob_id, data)
         elif cob_id in self.sdo_rx:
@@ -204,11 +206,16 @@ class Plant:
                 node.on_rpdo((controlword,), (torque,))
         self._rpdo_fresh = True
 
-    def on_sync(self, timestamp: float) -> None:
+    def on_sync(self, timestamp: float, counter: int | None = None) -> None:
         if not all(n.nmt_state == OPERATIONAL for n in self.nodes):
             self.counts["syncs_ignored"] += 1
             return
         k = self.k
+        if counter is not None and self.nodes[0].values.get((0x1019, 0), 0) > 1:
+            missed = cs.syncs_missed(k, counter)
+            if missed:  # the counter says which cycle this SYNC opens
+                self.counts["syncs_missed"] += missed
+                k += missed
         # 1-2: latch and send what the drives measured at this SYNC
         for cob_id, data in self.profile.encode_tpdo(self._statuswords(), self._enc[0], self._enc[1]):
             self._send(cob_id, data)
@@ -233,10 +240,12 @@ class Plant:
         fmu = self._fmu
         fmu.set_inputs(cs.torque_to_volts(tx), cs.torque_to_volts(ty), d_x, d_y)
         fmu.do_step(dt)
-        if k >= self.rows.size:
+        n = self.n
+        if n >= self.rows.size:
             self.rows = np.concatenate([self.rows, np.zeros(self.rows.size, PLANT_DTYPE)])
         row = (k, self.t, enc_x, enc_y, x, y, vx, vy, fx, fy, d_x, d_y, tx, ty, sync_period, late)
-        self.rows[k] = row
+        self.rows[n] = row
+        self.n = n + 1
         if self.publish is not None:
             self.publish(row)
         self.t += dt
@@ -291,4 +300,4 @@ class Plant:
                     self._consumer_seen.pop(producer, None)
 
     def record(self) -> np.ndarray:
-        return self.rows[: self.k]
+        return self.rows[: self.n]

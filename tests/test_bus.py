@@ -38,7 +38,7 @@ def test_boot_and_shutdown_match_the_recorded_sequence(profile):
         frames = rig.frames()
     lines = [f"{m.arbitration_id:03X} {bytes(m.data).hex()}" for m in frames
              if not (0x700 < m.arbitration_id < 0x780 and bytes(m.data) != b"\x00")]  # periodic heartbeats
-    first_sync = lines.index("080 ")
+    first_sync = next(i for i, l in enumerate(lines) if l.startswith("080 "))
     shutdown = next(i for i, l in enumerate(lines) if l[4:8] == "0600" and l.startswith("20"))
     got = lines[:first_sync] + lines[shutdown:]
     want = [l.rstrip("\n") for l in (DATA / f"boot_shutdown_{profile}.txt").read_text().splitlines()
@@ -189,3 +189,27 @@ def test_a_capture_decodes_into_the_recorded_counts_and_commands(tmp_path, profi
     assert main(["decode", str(log), "--profile", profile, "--csv", str(tmp_path / "c.csv")]) == 0
     assert f"{rows.size} cycles" in capsys.readouterr().out
     assert (tmp_path / "c.csv").read_text().count("\n") == rows.size + 1
+
+
+def test_a_missed_sync_is_known_from_the_counter_and_the_records_still_join():
+    from hil.record import CONTROLLER_DTYPE, merge_roles
+
+    cfg = RunConfig(profile="fd", duration=0.01).validate()
+    with Rig(cfg) as rig:
+        plant = rig.plant
+        plant.stop_requested = True
+        rig.thread.join(2)
+        node = plant.nodes[0]
+        node.nmt_state = OPERATIONAL
+        node.values[(0x1019, 0)] = cs.SYNC_COUNTER_OVERFLOW
+        for counter in (1, 2, 4, 5):  # the SYNC carrying 3 never arrived
+            plant.on_sync(counter * 2e-4, counter)
+        rec = plant.record()
+    assert rec["k"].tolist() == [0, 1, 3, 4]
+    assert plant.counts["syncs_missed"] == 1
+    ctrl = np.zeros(5, CONTROLLER_DTYPE)
+    ctrl["k"] = np.arange(5)
+    ctrl["enc_x"] = np.arange(5) * 10
+    merged = merge_roles(ctrl, rec)
+    assert merged["k"].tolist() == [0, 1, 3, 4] and merged["enc_x"].tolist() == [0, 10, 30, 40]
+    assert cs.syncs_missed(239, 1) == 1 and cs.sync_counter(240) == 1  # the counter wraps at 240

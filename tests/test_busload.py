@@ -83,14 +83,14 @@ def test_fd_length_out_of_range(bad):
 def test_cycle_frames_classical():
     frames = cycle_frames("classical")
     assert [(f.cob_id, f.payload_len, f.fd) for f in frames] == [
-        (0x080, 0, False), (0x201, 4, False), (0x202, 4, False),
+        (0x080, 1, False), (0x201, 4, False), (0x202, 4, False),
         (0x181, 6, False), (0x182, 6, False)]
 
 
 def test_cycle_frames_fd():
     frames = cycle_frames("fd")
     assert [(f.cob_id, f.payload_len, f.fd) for f in frames] == [
-        (0x080, 0, True), (0x201, 8, True), (0x181, 12, True)]
+        (0x080, 1, True), (0x201, 8, True), (0x181, 12, True)]
 
 
 def test_cycle_frames_unknown_profile():
@@ -105,10 +105,11 @@ def test_one_axis_classical_is_about_285us_with_8_byte_tpdo():
 
 def test_classical_1ms_fits():
     b = budget("classical", 1e-3, 1_000_000)
-    assert b.total * 1e6 == pytest.approx(55 + 2 * 95 + 2 * 115)
-    assert b.load == pytest.approx(0.475)
+    # SYNC with its 1-byte counter (65 µs), two 4-byte RPDOs, two 6-byte TPDOs
+    assert b.total * 1e6 == pytest.approx(65 + 2 * 95 + 2 * 115)
+    assert b.load == pytest.approx(0.485)
     assert b.fits
-    assert b.nearest_period == pytest.approx(600e-6)
+    assert b.nearest_period == pytest.approx(650e-6)
     assert check_schedule("classical", 1e-3, 1_000_000) .fits
 
 
@@ -116,20 +117,20 @@ def test_classical_0_2ms_refused_with_numbers():
     with pytest.raises(ScheduleError) as info:
         check_schedule("classical", 0.2e-3, 1_000_000)
     msg = str(info.value)
-    assert "475.0 µs" in msg          # worst-case total
-    assert "237.5 %" in msg           # load
+    assert "485.0 µs" in msg          # worst-case total
+    assert "242.5 %" in msg           # load
     assert "80 %" in msg              # the limit
-    assert "600 µs" in msg            # nearest period that fits
-    assert info.value.budget.nearest_period == pytest.approx(600e-6)
+    assert "650 µs" in msg            # nearest period that fits
+    assert info.value.budget.nearest_period == pytest.approx(650e-6)
 
 
 def test_fd_two_axes_at_0_2ms_is_just_over_the_limit():
     b = budget("fd", 0.2e-3, 1_000_000, 5_000_000)
-    assert b.total * 1e6 == pytest.approx(40.6 + 56.6 + 64.6)
-    assert b.load == pytest.approx(0.809)
+    assert b.total * 1e6 == pytest.approx(42.6 + 56.6 + 64.6)  # SYNC with its counter byte
+    assert b.load == pytest.approx(0.819)
     assert not b.fits
     assert b.nearest_period == pytest.approx(250e-6)
-    with pytest.raises(ScheduleError, match="161.8"):
+    with pytest.raises(ScheduleError, match="163.8"):
         check_schedule("fd", 0.2e-3, 1_000_000, 5_000_000)
     # with a limit of 85 % it is accepted
     assert check_schedule("fd", 0.2e-3, 1_000_000, 5_000_000, limit=0.85).fits
@@ -151,8 +152,8 @@ def test_nearest_period_actually_fits_and_one_step_less_does_not():
 def test_format_budget_lists_frames_and_totals():
     text = format_budget(budget("classical", 1e-3, 1_000_000))
     assert "0x0080" in text and "0x0182" in text
-    assert "475.0" in text
-    assert "47.5 %" in text
+    assert "485.0" in text
+    assert "48.5 %" in text
 
 
 def test_data_bitrate_rejected_for_classical():
@@ -169,8 +170,8 @@ def _cli(argv):
 def test_cli_exit_codes(capsys):
     assert _cli(["--profile", "classical", "--period", "0.001", "--bitrate", "1000000"]) == 0
     out = capsys.readouterr()
-    assert "47.5 %" in out.out and out.err == ""
+    assert "48.5 %" in out.out and out.err == ""
     assert _cli(["--profile", "classical", "--period", "0.0002", "--bitrate", "1000000"]) == 1
     out = capsys.readouterr()
-    assert "237.5 %" in out.out
-    assert "refused" in out.err and "600 µs" in out.err
+    assert "242.5 %" in out.out
+    assert "refused" in out.err and "650 µs" in out.err

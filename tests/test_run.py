@@ -61,7 +61,7 @@ def test_a_schedule_that_cannot_fit_is_refused_with_the_numbers(tmp_path, capsys
                "--duration", "0.1", "--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert rc == 2
-    assert "475.0 µs" in err and "237.5 %" in err and "600 µs" in err and "--allow-overload" in err
+    assert "485.0 µs" in err and "242.5 %" in err and "650 µs" in err and "--allow-overload" in err
 
 
 def test_bad_fmu_is_a_clear_error(tmp_path, capsys):

@@ -78,5 +78,9 @@ def test_ten_seconds_of_realtime_telemetry_lose_no_sample(tmp_path):
                     telemetry_hub="tcp/127.0.0.1:17663")
     cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
     idx = hilrun.run(cfg, tmp_path, busload)
-    assert idx["cycles"] >= 49_999
+    samples = idx["recording"]["samples"]
+    # every cycle's sample reached the recording; (a SYNC the plant's socket dropped during a VM
+    # stall is a bus matter: the plant counts it from the SYNC counter, the logger does not)
+    assert samples["controller"] == 50_000
+    assert samples["plant"] >= 49_000
     assert idx["lost_samples"] == {"controller": 0, "plant": 0, "total": 0}
