@@ -61,7 +61,10 @@ class ControllerRole:
                 sys.setswitchinterval(GIL_SWITCH_S)
                 # The n-th SYNC is due at t0 + n Ts: after a stall the late ones go out at once
                 clock = NaiveClock(cfg.period) if cfg.clock == "naive" else DeadlineClock(cfg.period, catch_up=True)
-                self.cyclic.run_realtime(clock, progress=progress)
+                if cfg.pipeline:
+                    self.cyclic.run_pipelined(clock, progress=progress)
+                else:
+                    self.cyclic.run_realtime(clock, progress=progress)
             else:
                 self.cyclic.run_lockstep(progress=progress)
             clean = True

@@ -23,6 +23,7 @@ class ControllerCore:
         self.state = self.law.initial_state(self.law.gains)
         self._prev = None  # previous (x, y); None before the first sample
         self._k_prev = None
+        self.last_counts = (0, 0)
         # Telemetry of the last cycle, read by whoever records it.
         self.u = (0.0, 0.0)  # commanded volts after DAC quantisation
         self.eps = (0.0, 0.0)  # (eps_c, eps_t) [m]
@@ -36,6 +37,7 @@ class ControllerCore:
         Ts = self.Ts
         dt = Ts if self._k_prev is None or k - self._k_prev == 1 else (k - self._k_prev) * Ts
         self._k_prev = k
+        self.last_counts = (enc_x, enc_y)
         x = enc_x * self.resolution
         y = enc_y * self.resolution
         px, py = self._prev if self._prev is not None else (x, y)

@@ -29,6 +29,11 @@ class CyclicError(RuntimeError):
     pass
 
 
+def core_enc(core) -> tuple[int, int]:
+    """The encoder counts the law last used (what a pipelined row records)."""
+    return core.last_counts
+
+
 class CyclicMaster:
     def __init__(self, bus: can.BusABC, profile, core: ControllerCore, cycles: int,
                  tpdo_timeout: float = 2.0, spin_s: float = 0.0, publish=None):
@@ -187,6 +192,77 @@ class CyclicMaster:
                 progress(k)
         self.counts["skipped_ticks"] = clock.skipped
         self.counts["clock_overruns"] = clock.overruns
+
+    def run_pipelined(self, clock, progress=None, progress_every: int = 2500) -> None:
+        """Realtime with no wait in the cycle: at SYNC k the law uses the TPDO that answered SYNC k-1
+        (it came during the last period), so the command acts two periods after its sample
+        instead of one. On a host where SYNC -> TPDO takes most of a period this keeps the SYNCs
+        on time; `hil reference --pipeline` models the same delay."""
+        enc = [0, 0]
+        prev = None  # counts of the newest TPDO that answered an earlier SYNC
+        bus, core, rows, sync, publish = self.bus, self.core, self.rows, self._sync, self.publish
+        Ts = core.Ts
+        cmd = (0, 0)
+        clock.start()
+        n_ticks = self.cycles
+        i = 0
+        pending = None  # a TPDO that arrived after SYNC k was sent: it answers SYNC k
+        while i < rows.size:
+            if self.stop_requested:
+                break
+            wake = clock.wait()
+            k = clock.served_k
+            if k >= n_ticks:
+                break
+            deadline = clock.deadline_ns
+            if pending is not None:
+                prev, pending = pending, None
+            sync.data = self._sync_data[k % cs.SYNC_COUNTER_OVERFLOW]
+            t_wall = time.time()
+            t_sync = time.monotonic_ns()
+            bus.send(sync)
+            self.last_k = k
+            t0 = time.monotonic_ns()
+            # everything queued: TPDOs received before this SYNC answer an earlier one
+            while True:
+                msg = bus.recv(0.0)
+                if msg is None:
+                    break
+                if msg.arbitration_id in self.tpdo_ids:
+                    self._decode_tpdo_into(msg, enc)
+                    if msg.timestamp < t_wall:
+                        prev = (enc[0], enc[1])
+                    else:
+                        pending = (enc[0], enc[1])
+            if prev is not None and k > 0:
+                cmd = core.step(k - 1, prev[0], prev[1])
+                prev = None
+            else:
+                self.counts["late_tpdo"] += k > 0
+            self._send_rpdo(*cmd)
+            t1 = time.monotonic_ns()
+            overrun = t1 > deadline
+            if overrun:
+                self.counts["overruns"] += 1
+            ref = core.ref
+            row = (k, k * Ts, core_enc(core)[0], core_enc(core)[1], cmd[0], cmd[1], core.u[0], core.u[1],
+                   ref.xd if ref else 0.0, ref.yd if ref else 0.0, core.eps[0], core.eps[1],
+                   core.theta_hat, t_sync, wake, t1 - t0, t1 - t_sync, overrun)
+            rows[i] = row
+            if publish is not None:
+                publish(row)
+            i += 1
+            self.k = i
+            if progress is not None and i % progress_every == 0:
+                progress(k)
+        self.counts["clock_overruns"] = clock.overruns
+
+    def _decode_tpdo_into(self, msg, enc) -> None:
+        axis, sw, pos = self.profile.decode_tpdo(msg.arbitration_id, msg.data)
+        if axis is None:
+            enc[0], enc[1] = pos
+        else:
+            enc[axis] = pos
 
     def record(self) -> np.ndarray:
         return self.rows[: self.k]

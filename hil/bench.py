@@ -177,12 +177,13 @@ def format_lockstep(results: dict) -> str:
 
 
 # -- the real-time loop ---------------------------------------------------------------------
-def _realtime(out: Path, cycles: int, telemetry: bool, port: int = 17690) -> tuple[dict, np.ndarray]:
+def _realtime(out: Path, cycles: int, telemetry: bool, pipeline: bool = True,
+              port: int = 17690) -> tuple[dict, np.ndarray]:
     from . import run as hilrun
     from .config import RunConfig
 
     cfg = RunConfig(duration=cycles * 0.0002, mode="realtime", rt_priority=80, controller_cpu=1, plant_cpu=0,
-                    telemetry_hub=f"tcp/127.0.0.1:{port}" if telemetry else None)
+                    pipeline=pipeline, telemetry_hub=f"tcp/127.0.0.1:{port}" if telemetry else None)
     cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
     idx = hilrun.run(cfg, out, busload)
     return idx, np.load(out / "controller.npy")
@@ -239,12 +240,15 @@ def bench_timing(out: Path, cycles: int = 10000, console=None) -> dict:
 
     say = console.print if console else print
     res: dict = {}
-    say("timing bench: realtime run with telemetry ...")
+    say("timing bench: realtime run, pipelined, with telemetry ...")
     idx, c = _realtime(out / "realtime", cycles, telemetry=True)
-    say("timing bench: realtime run without telemetry ...")
+    say("timing bench: realtime run, pipelined, without telemetry ...")
     idx0, c0 = _realtime(out / "realtime-no-telemetry", cycles, telemetry=False)
+    say("timing bench: realtime run, waiting for the TPDO in the cycle, with telemetry ...")
+    idx1, c1 = _realtime(out / "realtime-unpipelined", cycles, telemetry=True, pipeline=False)
     ours = wake_percentiles(c["wake_ns"])
     res["ours"] = {"wake": ours, "timing": idx["timing"]}
+    res["unpipelined"] = {"wake": wake_percentiles(c1["wake_ns"]), "timing": idx1["timing"]}
     try:
         say("timing bench: cyclictest ...")
         cyc = run_cyclictest(period_us=200, loops=cycles, priority=80)
@@ -304,12 +308,15 @@ def format_timing(r: dict) -> str:
                      f"{fmt(ra.get('p999_us'))} | {fmt(ra.get('max_us'))} |")
     else:
         lines.append(f"| cyclictest | {cyc.get('error', 'not run')} | | | |")
-    t = r["ours"]["timing"]
-    lines += ["", "| SYNC period | mean µs | |jitter| p50 | p99 | p99.9 | max | overruns | plant deadline misses |",
-              "|---|---|---|---|---|---|---|---|",
-              f"| hil, 0.2 ms, plant + logger | {t['period_mean_us']:.3f} | {t['jitter_p50_us']:.1f} | "
-              f"{t['jitter_p99_us']:.1f} | {t['jitter_p999_us']:.1f} | {t['jitter_max_us']:.1f} | {t['overruns']} | "
-              f"{t['deadline_misses']} |"]
+    u = r["unpipelined"]["wake"]
+    lines.insert(3, f"| hil loop, not pipelined | {u['p50_us']:.1f} | {u['p99_us']:.1f} | {u['p999_us']:.1f} | "
+                    f"{u['max_us']:.1f} |")
+    lines += ["", "| SYNC period, 0.2 ms, plant + logger | mean µs | \\|jitter\\| p50 | p99 | p99.9 | max | overruns "
+              "| plant deadline misses |", "|---|---|---|---|---|---|---|---|"]
+    for label, t in (("pipelined", r["ours"]["timing"]), ("not pipelined", r["unpipelined"]["timing"])):
+        lines.append(f"| {label} | {t['period_mean_us']:.3f} | {t['jitter_p50_us']:.1f} | "
+                     f"{t['jitter_p99_us']:.1f} | {t['jitter_p999_us']:.1f} | {t['jitter_max_us']:.1f} | "
+                     f"{t['overruns']} | {t['deadline_misses']} |")
     tc = r["telemetry_cost"]
     lines += ["", "| SYNC to RPDO [µs] | p50 | p99 | overruns |", "|---|---|---|---|",
               f"| with telemetry | {tc['sync_to_rpdo_with']['p50_us']:.1f} | {tc['sync_to_rpdo_with']['p99_us']:.1f} | {tc['overruns_with']} |",

@@ -20,6 +20,8 @@ def _add_case_arguments(p: argparse.ArgumentParser, single: bool = True) -> None
     p.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version of our FMU (default 2)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="override a plant FMU parameter, repeatable (e.g. --param cog1_x=0)")
+    p.add_argument("--pipeline", action="store_true",
+                   help="two periods of transport delay, as the pipelined realtime loop has (run: realtime only)")
     p.add_argument("--rescale-gains", action="store_true",
                    help="scale the paper's gains (tuned for 0.2 ms) to the period: bandwidth x 0.2 ms / period")
     p.add_argument("--out", required=True, help="output directory")
@@ -50,6 +52,7 @@ def _config(args) -> RunConfig:
         plant_parameters=_parse_params(args.param),
         out=args.out,
         gain_scale=(0.0002 / args.period) if getattr(args, "rescale_gains", False) else 1.0,
+        pipeline=getattr(args, "pipeline", False),
     ).validate()
 
 

@@ -81,6 +81,7 @@ class RunConfig:
     poll_us: int = 0
     rt_priority: int | None = None  # SCHED_FIFO priority of the controller (plant: one less)
     clock: str = "deadline"  # "naive": time.sleep(Ts) with no deadline arithmetic, to show it fails
+    pipeline: bool = False  # realtime: the law uses the TPDO of the previous SYNC (two periods of delay)
     controller_cpu: int | None = None
     plant_cpu: int | None = None
 

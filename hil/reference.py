@@ -52,7 +52,8 @@ def run_reference(cfg: RunConfig, progress: Callable[[int], None] | None = None,
     core = ControllerCore(cfg.controller, cfg.contour, Ts, gain_scale=cfg.gain_scale)
     disturbance = cfg.experiment_set.disturbance
     rows = np.zeros(n, CYCLE_DTYPE)
-    cmd_prev = (0, 0)
+    # commands in flight: one period on the bus, two when the realtime loop is pipelined
+    in_flight = [(0, 0)] * (2 if cfg.pipeline else 1)
     k = 0
     with GantryFMU(resolve_fmu(cfg), parameters=cfg.plant_parameter_values()) as fmu:
         try:
@@ -60,12 +61,13 @@ def run_reference(cfg: RunConfig, progress: Callable[[int], None] | None = None,
                 enc_x, enc_y, x, y, vx, vy, fx, fy = fmu.read()
                 cx, cy = core.step(k, enc_x, enc_y)
                 d_x, d_y = disturbance(k * Ts)
+                cmd_prev = in_flight.pop(0)
                 fmu.set_inputs(torque_to_volts(cmd_prev[0]), torque_to_volts(cmd_prev[1]), d_x, d_y)
                 fmu.do_step(Ts)
                 ref = core.ref
                 rows[k] = (k, k * Ts, enc_x, enc_y, cx, cy, core.u[0], core.u[1], ref.xd, ref.yd,
                            core.eps[0], core.eps[1], core.theta_hat, x, y, vx, vy, fx, fy, d_x, d_y)
-                cmd_prev = (cx, cy)
+                in_flight.append((cx, cy))
                 if progress is not None and (k + 1) % progress_every == 0:
                     progress(progress_every)
         except KeyboardInterrupt:

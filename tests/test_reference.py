@@ -83,3 +83,12 @@ def test_ctrl_c_keeps_the_completed_cycles(tmp_path):
     idx = json.loads((out / "indexes.json").read_text())
     assert 0 < idx["cycles"] < 3_000_000
     assert load_cycles(out / "cycles.npz").size == idx["cycles"]
+
+
+def test_pipelined_reference_has_two_periods_of_delay(tmp_path):
+    from hil.config import RunConfig
+    from hil.reference import run_reference
+
+    c = run_reference(RunConfig(duration=0.05, pipeline=True))
+    np.testing.assert_allclose(c["force_x"][3:], 100.0 * c["u_x"][:-3], rtol=1e-12, atol=1e-12)
+    assert np.all(c["force_x"][:3] == 0.0)
