@@ -29,11 +29,6 @@ class CyclicError(RuntimeError):
     pass
 
 
-def core_enc(core) -> tuple[int, int]:
-    """The encoder counts the law last used (what a pipelined row records)."""
-    return core.last_counts
-
-
 class CyclicMaster:
     def __init__(self, bus: can.BusABC, profile, core: ControllerCore, cycles: int,
                  tpdo_timeout: float = 2.0, spin_s: float = 0.0, publish=None):
@@ -142,8 +137,7 @@ class CyclicMaster:
         """SYNC on the deadlines of `clock` (hil.realtime.DeadlineClock): the SYNC of tick k is due
         at t0 + k Ts. Ticks the clock had to skip after a stall are skipped, not caught up in a burst."""
         enc = [0, 0]
-        bus, core, rows, sync, publish = self.bus, self.core, self.rows, self._sync, self.publish
-        Ts = core.Ts
+        bus, core, rows, sync = self.bus, self.core, self.rows, self._sync
         period_ns = clock.period_ns
         cmd = (0, 0)
         # Waiting for the TPDO ends this long before the next SYNC is due, to leave time for the
@@ -179,15 +173,8 @@ class CyclicMaster:
             # in the slack before the next deadline: a TPDO still queued answers an earlier SYNC and
             # must not pass for the next one's (and udp_multicast's echoes of our own frames go too)
             self._drain()
-            ref = core.ref
-            row = (k, k * Ts, enc[0], enc[1], cmd[0], cmd[1], core.u[0], core.u[1],
-                   ref.xd if ref else 0.0, ref.yd if ref else 0.0, core.eps[0], core.eps[1],
-                   core.theta_hat, t_sync, wake, t1 - t0, t1 - t_sync, overrun)
-            rows[i] = row
-            if publish is not None:
-                publish(row)
+            self._record(i, k, enc[0], enc[1], cmd, t_sync, wake, t1 - t0, overrun, t1)
             i += 1
-            self.k = i
             if progress is not None and i % progress_every == 0:
                 progress(k)
         self.counts["skipped_ticks"] = clock.skipped
@@ -200,8 +187,7 @@ class CyclicMaster:
         on time; `hil reference --pipeline` models the same delay."""
         enc = [0, 0]
         prev = None  # counts of the newest TPDO that answered an earlier SYNC
-        bus, core, rows, sync, publish = self.bus, self.core, self.rows, self._sync, self.publish
-        Ts = core.Ts
+        bus, core, rows, sync = self.bus, self.core, self.rows, self._sync
         cmd = (0, 0)
         clock.start()
         n_ticks = self.cycles
@@ -244,18 +230,23 @@ class CyclicMaster:
             overrun = t1 > deadline
             if overrun:
                 self.counts["overruns"] += 1
-            ref = core.ref
-            row = (k, k * Ts, core_enc(core)[0], core_enc(core)[1], cmd[0], cmd[1], core.u[0], core.u[1],
-                   ref.xd if ref else 0.0, ref.yd if ref else 0.0, core.eps[0], core.eps[1],
-                   core.theta_hat, t_sync, wake, t1 - t0, t1 - t_sync, overrun)
-            rows[i] = row
-            if publish is not None:
-                publish(row)
+            self._record(i, k, *core.last_counts, cmd, t_sync, wake, t1 - t0, overrun, t1)
             i += 1
-            self.k = i
             if progress is not None and i % progress_every == 0:
                 progress(k)
         self.counts["clock_overruns"] = clock.overruns
+
+    def _record(self, i, k, enc_x, enc_y, cmd, t_sync, wake, compute, overrun, t_rpdo) -> None:
+        """Row i of the record (CONTROLLER_DTYPE order), also published as telemetry."""
+        core = self.core
+        ref = core.ref
+        row = (k, k * core.Ts, enc_x, enc_y, cmd[0], cmd[1], core.u[0], core.u[1],
+               ref.xd if ref else 0.0, ref.yd if ref else 0.0, core.eps[0], core.eps[1],
+               core.theta_hat, t_sync, wake, compute, t_rpdo - t_sync, overrun)
+        self.rows[i] = row
+        if self.publish is not None:
+            self.publish(row)
+        self.k = i + 1
 
     def _decode_tpdo_into(self, msg, enc) -> None:
         axis, sw, pos = self.profile.decode_tpdo(msg.arbitration_id, msg.data)

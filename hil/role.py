@@ -149,14 +149,7 @@ def helpers_off_loop_cpu(cfg: RunConfig, loop_cpu: int | None) -> None:
     others = set(os.sched_getaffinity(0)) - {loop_cpu}
     if others:
         os.sched_setaffinity(0, others)
-    if cfg.rt_priority and loop_cpu == cfg.controller_cpu:
-        # Helper threads hold the GIL now and then; preempted while holding it by the other role's
-        # SCHED_FIFO loop on their CPU, they would stall our loop (priority inversion through the
-        # GIL). At a priority above both loops they finish and hand the GIL back.
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(cfg.rt_priority + 1, 99)))
-        except OSError:
-            pass
+
 
 
 class Telemetry:
@@ -169,7 +162,11 @@ class Telemetry:
             from . import telemetry as tm
 
             self._session = tm.open_session("client", list(cfg.telemetry_connect))
-            self.pub = tm.Publisher(self._session, cfg.run_id, role)
+            # the controller's sender thread runs above both loops (see Publisher); only Python
+            # threads hold the GIL, so zenoh's own threads keep their normal priority
+            prio = (min(cfg.rt_priority + 1, 99) if cfg.mode == "realtime" and cfg.rt_priority
+                    and role == "controller" else None)
+            self.pub = tm.Publisher(self._session, cfg.run_id, role, sender_priority=prio)
             if role == "controller":
                 self.pub.serve_info(cfg.to_dict())
 

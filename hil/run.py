@@ -23,7 +23,7 @@ import numpy as np
 
 from . import netns
 from .busload import ScheduleError, check_schedule
-from .bus import BusConfig, BusError, choose_bus
+from .bus import BusConfig, choose_bus
 from .config import ConfigError, RunConfig
 from .record import merge_roles
 from .reference import resolve_fmu, write_run

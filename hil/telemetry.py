@@ -297,14 +297,14 @@ class Publisher:
     preallocated batch and, when the batch is full, hands it to a sender thread through a bounded
     queue with ``put_nowait``. It never waits for the network; when the queue is full the batch is
     dropped and counted in ``dropped_samples``. The sender encodes and publishes with congestion
-    control DROP (zenoh waits at most about 1 ms, then drops, which it does not report).
+    control BLOCK in that thread only (see below), so zenoh never drops a batch silently.
 
     `row` is a tuple in ``hil.record`` field order (CONTROLLER_DTYPE or PLANT_DTYPE, without seq).
     Not thread-safe: push from one thread.
     """
 
     def __init__(self, session: zenoh.Session, run_id: str, role: str, batch: int = 50,
-                 max_pending: int = 64):
+                 max_pending: int = 64, sender_priority: int | None = None):
         if role not in ROLE_CODES:
             raise ValueError(f"role: {role!r} is not one of {', '.join(ROLES)}")
         if batch < 1 or max_pending < 1:
@@ -323,13 +323,20 @@ class Publisher:
         self._pool: list[np.ndarray] = [np.zeros(self.batch, self.dtype) for _ in range(4)]
         self._buf = self._pool.pop()
         self._queue: queue.Queue = queue.Queue(maxsize=max_pending)
+        # BLOCK, in the sender thread only: when the hub is slow the sender waits, the bounded
+        # queue in front of it absorbs up to max_pending batches, and only a full queue drops (and
+        # counts) at push. With DROP, zenoh discarded batches silently whenever the logger was
+        # starved of CPU by the real-time loops.
         self._pub = session.declare_publisher(cycles_key(run_id, role),
-                                              congestion_control=zenoh.CongestionControl.DROP)
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
         self._events_key = events_key(run_id)
         self._token = session.liveliness().declare_token(alive_key(run_id, role))
         self._queryable = None
         self._info: bytes | None = None
         self._closed = False
+        # A realtime role gives the sender thread a SCHED_FIFO priority above its loops: preempted
+        # while it holds the GIL, it would stall the loop that waits for the GIL.
+        self.sender_priority = sender_priority
         self._sender = threading.Thread(target=self._send_loop, name=f"telemetry-{role}", daemon=True)
         self._sender.start()
 
@@ -358,6 +365,14 @@ class Publisher:
         self._buf = self._pool.pop() if self._pool else np.zeros(self.batch, self.dtype)
 
     def _send_loop(self) -> None:
+        if self.sender_priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.sender_priority))
+            except OSError:
+                pass
+        self._send_loop_body()
+
+    def _send_loop_body(self) -> None:
         while True:
             item = self._queue.get()
             try:

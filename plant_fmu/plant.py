@@ -24,7 +24,7 @@ from hil.config import RunConfig
 from hil.record import PLANT_DTYPE
 from hil.role import Telemetry, helpers_off_loop_cpu
 
-from .drive import (BOOTUP, EMCY_HEARTBEAT, EMCY_PDO_LENGTH, NMT_START, NMT_STOP, OPERATIONAL,
+from .drive import (BOOTUP, EMCY_HEARTBEAT, EMCY_PDO_LENGTH, NMT_START, OPERATIONAL,
                     STOPPED, DriveNode)
 
 log = logging.getLogger("hil.plant")

@@ -20,6 +20,7 @@ earlier runs (5 µs met in 5): that loop is measured by `hil bench`, not held to
 """
 import os
 
+import numpy as np
 import pytest
 
 from hil import run as hilrun
@@ -63,7 +64,7 @@ def failed_checks(idx: dict) -> list[str]:
 def test_the_realtime_loop_holds_its_period(tmp_path):
     idx = realtime_run(tmp_path, "deadline", 17661)
     print({k: v for k, v in idx["timing"].items()})
-    assert idx["timing"]["cycles"] >= CYCLES - 1
+    assert np.load(tmp_path / "controller.npy").size == CYCLES  # the loop served every cycle
     assert failed_checks(idx) == []
 
 
