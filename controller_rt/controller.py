@@ -14,7 +14,6 @@ from .cyclic import CyclicMaster
 from .master import DriveMaster
 
 log = logging.getLogger("hil.controller")
-GIL_SWITCH_S = 50e-6
 
 
 class ControllerRole:
@@ -52,12 +51,11 @@ class ControllerRole:
             if cfg.bus.get("interface") == "socketcan":
                 bus.set_filters(cs.controller_can_filters(self.profile))
             if cfg.mode == "realtime":
-                from hil.realtime import DeadlineClock, NaiveClock, format_setup, setup_realtime
+                from hil.realtime import GIL_SWITCH_S, DeadlineClock, NaiveClock, format_setup, setup_realtime
 
                 self.setup_report = format_setup(setup_realtime(priority=cfg.rt_priority or None,
                                                                 cpu=cfg.controller_cpu))
                 log.info("real-time setup:\n%s", self.setup_report)
-                # another Python thread (telemetry's sender) gives the GIL back after this long, not 5 ms
                 sys.setswitchinterval(GIL_SWITCH_S)
                 # The n-th SYNC is due at t0 + n Ts: after a stall the late ones go out at once
                 clock = NaiveClock(cfg.period) if cfg.clock == "naive" else DeadlineClock(cfg.period, catch_up=True)

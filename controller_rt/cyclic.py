@@ -64,11 +64,33 @@ class CyclicMaster:
                 msg.data = data
             send(msg)
 
+    def _send_sync(self, k: int) -> int:
+        """SYNC of cycle k, with its counter; returns the CLOCK_MONOTONIC time it went out [ns]."""
+        sync = self._sync
+        sync.data = self._sync_data[k % cs.SYNC_COUNTER_OVERFLOW]
+        t_sync = time.monotonic_ns()
+        self.bus.send(sync)
+        self.last_k = k
+        return t_sync
+
+    def _decode_tpdo_into(self, msg, enc: list[int]) -> None:
+        """Position actual of a TPDO into enc; a drive reporting FAULT ends the run."""
+        axis, sw, pos = self.profile.decode_tpdo(msg.arbitration_id, msg.data)
+        if axis is None:
+            enc[0], enc[1] = pos
+            words = sw
+        else:
+            enc[axis] = pos
+            words = (sw,)
+        for w in words:
+            if w & CW_FAULT_BIT:
+                raise CyclicError(f"cycle {self.last_k}: a drive reports FAULT (statusword 0x{w:04X})")
+
     def _receive_tpdos(self, deadline_ns: int, enc: list[int]) -> bool:
         """Collect this cycle's TPDOs into enc; False if they were not all in by deadline_ns."""
         need = self._n_tpdo
         got = 0
-        bus, profile = self.bus, self.profile
+        bus = self.bus
         while got < need:
             left = (deadline_ns - time.monotonic_ns()) / 1e9
             msg = recv_spin(bus, left, self.spin_s) if left > 0 else bus.recv(0.0)
@@ -76,16 +98,7 @@ class CyclicMaster:
                 return False
             cob_id = msg.arbitration_id
             if cob_id in self.tpdo_ids:
-                axis, sw, pos = profile.decode_tpdo(cob_id, msg.data)
-                if axis is None:
-                    enc[0], enc[1] = pos
-                    words = sw
-                else:
-                    enc[axis] = pos
-                    words = (sw,)
-                for w in words:
-                    if w & CW_FAULT_BIT:
-                        raise CyclicError(f"cycle {self.k}: a drive reports FAULT (statusword 0x{w:04X})")
+                self._decode_tpdo_into(msg, enc)
                 got += 1
             elif cs.EMCY_BASE < cob_id < cs.EMCY_BASE + 0x80:
                 self.counts["emcy"] += 1
@@ -104,61 +117,68 @@ class CyclicMaster:
             if msg.arbitration_id in self.tpdo_ids:
                 self.counts["stale_tpdo"] += 1
 
+    def _record(self, i, k, enc_x, enc_y, cmd, t_sync, wake, compute, t_rpdo, deadline=None) -> None:
+        """Row i of the record (CONTROLLER_DTYPE order), also published as telemetry. The cycle
+        overran if its RPDO left after `deadline`, the next SYNC's (realtime only)."""
+        overrun = deadline is not None and t_rpdo > deadline
+        if overrun:
+            self.counts["overruns"] += 1
+        core = self.core
+        ref = core.ref
+        row = (k, k * core.Ts, enc_x, enc_y, cmd[0], cmd[1], core.u[0], core.u[1],
+               ref.xd if ref else 0.0, ref.yd if ref else 0.0, core.eps[0], core.eps[1],
+               core.theta_hat, t_sync, wake, compute, t_rpdo - t_sync, overrun)
+        self.rows[i] = row
+        if self.publish is not None:
+            self.publish(row)
+        self.k = i + 1
+
     def run_lockstep(self, progress=None, progress_every: int = 2500) -> None:
         enc = [0, 0]
-        bus, core, rows, sync, publish = self.bus, self.core, self.rows, self._sync, self.publish
-        Ts = core.Ts
+        core = self.core
         timeout_ns = int(self.tpdo_timeout * 1e9)
         for k in range(self.cycles):
             if self.stop_requested:
                 break
-            self.k = k
-            sync.data = self._sync_data[k % cs.SYNC_COUNTER_OVERFLOW]
-            t_sync = time.monotonic_ns()
-            bus.send(sync)
-            self.last_k = k
+            t_sync = self._send_sync(k)
             if not self._receive_tpdos(t_sync + timeout_ns, enc):
                 raise CyclicError(f"cycle {k}: no TPDO from the drives within {self.tpdo_timeout:g} s of SYNC")
             t0 = time.monotonic_ns()
-            cx, cy = core.step(k, enc[0], enc[1])
-            self._send_rpdo(cx, cy)
+            cmd = core.step(k, enc[0], enc[1])
+            self._send_rpdo(*cmd)
             t1 = time.monotonic_ns()
-            ref = core.ref
-            row = (k, k * Ts, enc[0], enc[1], cx, cy, core.u[0], core.u[1], ref.xd, ref.yd,
-                   core.eps[0], core.eps[1], core.theta_hat, t_sync, 0, t1 - t0, t1 - t_sync, 0)
-            rows[k] = row
-            if publish is not None:
-                publish(row)
-            self.k = k + 1
+            self._record(k, k, enc[0], enc[1], cmd, t_sync, 0, t1 - t0, t1)
             if progress is not None and (k + 1) % progress_every == 0:
                 progress(k + 1)
 
+    def _ticks(self, clock, progress, progress_every: int):
+        """(row, tick k, wake lateness [ns], next SYNC's deadline [ns]) for each tick `clock`
+        serves, until the run's cycles are done or a stop is requested."""
+        clock.start()
+        for i in range(self.rows.size):
+            if self.stop_requested:
+                return
+            wake = clock.wait()
+            k = clock.served_k
+            if k >= self.cycles:
+                return
+            yield i, k, wake, clock.deadline_ns
+            if progress is not None and (i + 1) % progress_every == 0:
+                progress(k)
+
     def run_realtime(self, clock, progress=None, progress_every: int = 2500) -> None:
         """SYNC on the deadlines of `clock` (hil.realtime.DeadlineClock): the SYNC of tick k is due
-        at t0 + k Ts. Ticks the clock had to skip after a stall are skipped, not caught up in a burst."""
+        at t0 + k Ts; after a stall the late SYNCs go out at once (catch-up)."""
         enc = [0, 0]
-        bus, core, rows, sync = self.bus, self.core, self.rows, self._sync
+        core = self.core
         period_ns = clock.period_ns
         cmd = (0, 0)
         # Waiting for the TPDO ends this long before the next SYNC is due, to leave time for the
         # law and the RPDO. A late loop (catching up after a stall) does not wait at all: it
         # takes a TPDO only if one is queued, and otherwise keeps the previous command.
         margin_ns = 80_000
-        clock.start()
-        n_ticks = self.cycles
-        i = 0
-        while i < rows.size:
-            if self.stop_requested:
-                break
-            wake = clock.wait()
-            k = clock.served_k
-            if k >= n_ticks:
-                break
-            deadline = clock.deadline_ns  # the next SYNC's deadline
-            sync.data = self._sync_data[k % cs.SYNC_COUNTER_OVERFLOW]
-            t_sync = time.monotonic_ns()
-            bus.send(sync)
-            self.last_k = k
+        for i, k, wake, deadline in self._ticks(clock, progress, progress_every):
+            t_sync = self._send_sync(k)
             on_time = self._receive_tpdos(min(t_sync + period_ns, deadline) - margin_ns, enc)
             t0 = time.monotonic_ns()
             if on_time:
@@ -167,16 +187,10 @@ class CyclicMaster:
                 self.counts["late_tpdo"] += 1
             self._send_rpdo(*cmd)
             t1 = time.monotonic_ns()
-            overrun = t1 > deadline
-            if overrun:
-                self.counts["overruns"] += 1
             # in the slack before the next deadline: a TPDO still queued answers an earlier SYNC and
             # must not pass for the next one's (and udp_multicast's echoes of our own frames go too)
             self._drain()
-            self._record(i, k, enc[0], enc[1], cmd, t_sync, wake, t1 - t0, overrun, t1)
-            i += 1
-            if progress is not None and i % progress_every == 0:
-                progress(k)
+            self._record(i, k, enc[0], enc[1], cmd, t_sync, wake, t1 - t0, t1, deadline)
         self.counts["skipped_ticks"] = clock.skipped
         self.counts["clock_overruns"] = clock.overruns
 
@@ -187,33 +201,17 @@ class CyclicMaster:
         on time; `hil reference --pipeline` models the same delay."""
         enc = [0, 0]
         prev = None  # counts of the newest TPDO that answered an earlier SYNC
-        bus, core, rows, sync = self.bus, self.core, self.rows, self._sync
-        cmd = (0, 0)
-        clock.start()
-        n_ticks = self.cycles
-        i = 0
         pending = None  # a TPDO that arrived after SYNC k was sent: it answers SYNC k
-        while i < rows.size:
-            if self.stop_requested:
-                break
-            wake = clock.wait()
-            k = clock.served_k
-            if k >= n_ticks:
-                break
-            deadline = clock.deadline_ns
+        bus, core = self.bus, self.core
+        cmd = (0, 0)
+        for i, k, wake, deadline in self._ticks(clock, progress, progress_every):
             if pending is not None:
                 prev, pending = pending, None
-            sync.data = self._sync_data[k % cs.SYNC_COUNTER_OVERFLOW]
-            t_wall = time.time()
-            t_sync = time.monotonic_ns()
-            bus.send(sync)
-            self.last_k = k
+            t_wall = time.time()  # receive timestamps are wall-clock
+            t_sync = self._send_sync(k)
             t0 = time.monotonic_ns()
             # everything queued: TPDOs received before this SYNC answer an earlier one
-            while True:
-                msg = bus.recv(0.0)
-                if msg is None:
-                    break
+            while (msg := bus.recv(0.0)) is not None:
                 if msg.arbitration_id in self.tpdo_ids:
                     self._decode_tpdo_into(msg, enc)
                     if msg.timestamp < t_wall:
@@ -227,33 +225,8 @@ class CyclicMaster:
                 self.counts["late_tpdo"] += k > 0
             self._send_rpdo(*cmd)
             t1 = time.monotonic_ns()
-            overrun = t1 > deadline
-            if overrun:
-                self.counts["overruns"] += 1
-            self._record(i, k, *core.last_counts, cmd, t_sync, wake, t1 - t0, overrun, t1)
-            i += 1
-            if progress is not None and i % progress_every == 0:
-                progress(k)
+            self._record(i, k, *core.last_counts, cmd, t_sync, wake, t1 - t0, t1, deadline)
         self.counts["clock_overruns"] = clock.overruns
-
-    def _record(self, i, k, enc_x, enc_y, cmd, t_sync, wake, compute, overrun, t_rpdo) -> None:
-        """Row i of the record (CONTROLLER_DTYPE order), also published as telemetry."""
-        core = self.core
-        ref = core.ref
-        row = (k, k * core.Ts, enc_x, enc_y, cmd[0], cmd[1], core.u[0], core.u[1],
-               ref.xd if ref else 0.0, ref.yd if ref else 0.0, core.eps[0], core.eps[1],
-               core.theta_hat, t_sync, wake, compute, t_rpdo - t_sync, overrun)
-        self.rows[i] = row
-        if self.publish is not None:
-            self.publish(row)
-        self.k = i + 1
-
-    def _decode_tpdo_into(self, msg, enc) -> None:
-        axis, sw, pos = self.profile.decode_tpdo(msg.arbitration_id, msg.data)
-        if axis is None:
-            enc[0], enc[1] = pos
-        else:
-            enc[axis] = pos
 
     def record(self) -> np.ndarray:
         return self.rows[: self.k]

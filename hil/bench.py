@@ -221,7 +221,7 @@ def cpu_budget(n: int = 20000) -> dict:
     from . import telemetry as tm
 
     ep = "tcp/127.0.0.1:17691"
-    with tm.session("router", [ep]) as router, tm.session("client", [ep]) as client:
+    with tm.session("router", [ep]), tm.session("client", [ep]) as client:
         pub = tm.Publisher(client, "bench", "controller")
         row = (0, 0.0, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (0.0,) * 8, 0, 0, 0, 0, 0)
         for k in range(n):

@@ -39,6 +39,10 @@ PR_SET_TIMERSLACK = 29
 PR_GET_TIMERSLACK = 30
 
 
+# A role's other Python threads (telemetry's sender) hand the GIL back after this long, not 5 ms.
+GIL_SWITCH_S = 50e-6
+
+
 @dataclass
 class SetupStep:
     """Outcome of one real-time set-up step. ``ok`` is False when the host refused it."""

@@ -30,11 +30,11 @@ def main(argv: list[str] | None = None) -> int:
         plant = keep["role"] = Plant(cfg, exit_on_stop=not args.serve_forever)
         plant.open()
         if cfg.mode == "realtime" and (cfg.rt_priority or cfg.plant_cpu is not None):
-            from hil.realtime import format_setup, setup_realtime
+            from hil.realtime import GIL_SWITCH_S, format_setup, setup_realtime
 
             prio = max(1, cfg.rt_priority - 1) if cfg.rt_priority else None
             log.info("real-time setup:\n%s", format_setup(setup_realtime(priority=prio, cpu=cfg.plant_cpu)))
-            sys.setswitchinterval(50e-6)  # telemetry's sender thread gives the GIL back quickly
+            sys.setswitchinterval(GIL_SWITCH_S)
         emit(event="ready", nodes=[n.node_id for n in plant.nodes], fmu=plant.fmu_path)
         plant.serve()
 
