@@ -9,7 +9,7 @@ OUT ?= results/paper
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,views,campaign]'
 	touch $@
 
 setup: $(VENV)/.installed

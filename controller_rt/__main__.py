@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from hil.role import add_common_arguments, emit, exit_now, run_role, save_record
+from hil.role import add_common_arguments, emit, exit_now, run_role
 
 log = logging.getLogger("hil.controller")
 
@@ -12,28 +12,33 @@ log = logging.getLogger("hil.controller")
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hil-controller", description=__doc__)
     add_common_arguments(p)
+    p.add_argument("--dry-run", action="store_true",
+                   help="boot the drives, read and check them against --drives, print what would be set; enable nothing")
+    p.add_argument("--drives", help="the drive description: a preset (bench, drive-1ms, drive-250us) or a TOML file")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from hil.bus import BusError
-
-    from .controller import ControllerRole
-    from .cyclic import CyclicError
-    from .master import BootError
 
     def start(cfg, keep):
-        role = keep["role"] = ControllerRole(cfg)
+        from .controller import ControllerRole  # heavy: imported once the configuration is known good
+
+        role = keep["role"] = ControllerRole(cfg, dry_run=args.dry_run)
+        if args.dry_run:
+            emit(event="dry_run", **role.dry_run())
+            return
         emit(event="boot", nodes=list(role.profile.node_ids), bus=cfg.bus.get("interface"))
         role.run(progress=lambda k: emit(event="progress", cycle=k, cycles=cfg.cycles),
                  on_enabled=lambda: emit(event="enabled"))  # disables the drives however it ends
 
     def finish(cfg, role, rc):
-        save_record(cfg.out, "controller", role.cyclic.record())
-        emit(event="done", cycles=role.cyclic.k, counts=role.cyclic.counts, rc=rc)
+        if args.dry_run:
+            return
+        role.cyclic.rows.close()  # the record streamed to OUT/controller.rec as the cycles ran
+        emit(event="done", rc=rc, **role.done_report())
 
-    return run_role("controller", args, start, finish, (BootError, CyclicError, BusError))
+    return run_role("controller", args, start, finish)
 
 
 if __name__ == "__main__":

@@ -3,14 +3,26 @@ from __future__ import annotations
 
 import logging
 import sys
+from pathlib import Path
 
-from hil import canopen_schedule as cs
-from hil.bus import BusConfig, open_bus
-from hil.config import RunConfig
-from hil.role import Telemetry, helpers_off_loop_cpu
+from hil.can import schedule as cs
+from hil.can.bus import open_bus
+from hil.can.faults import wrap
+from hil.config import BusConfig, RunConfig
+from hil.faults import Fault
+from hil.rt.clock import DeadlineClock, NaiveClock
+from hil.rt.setup import (
+    GIL_SWITCH_S,
+    format_setup,
+    helpers_off_loop_cpu,
+    setup_realtime,
+)
+from hil.telemetry.publisher import RoleTelemetry
 
 from .core import ControllerCore
-from .cyclic import CyclicMaster
+from .cyclic import CyclicMaster, EnvelopeStop
+from .envelope import Limits
+from .laws.gains_file import load_run_gains
 from .master import DriveMaster
 
 log = logging.getLogger("hil.controller")
@@ -18,21 +30,61 @@ log = logging.getLogger("hil.controller")
 
 class ControllerRole:
     """Build with the configuration (and a bus, for in-process use); `run()` may raise, and
-    `cyclic` keeps every cycle completed before that."""
+    `cyclic` keeps every cycle completed before that. The bus is shut down at the end of `run`
+    if the role opened it, or if `close_bus` says so."""
 
-    def __init__(self, cfg: RunConfig, bus=None):
+    def __init__(self, cfg: RunConfig, bus=None, close_bus: bool | None = None, dry_run: bool = False):
         self.cfg = cfg
-        self.profile = cs.make_profile(cfg.profile, cfg.node_ids)
-        self.own_bus = bus is None
-        self.bus = open_bus(BusConfig(**cfg.bus)) if bus is None else bus
+        self.profile = cs.make_profile(cfg.profile, cfg.node_ids, stamped=cfg.tpdo_stamp)
+        self.bus_config = BusConfig(**cfg.bus)
+        self.close_bus = bus is None if close_bus is None else close_bus
+        self.bus = open_bus(self.bus_config, node_ids=self.profile.node_ids) if bus is None else bus
+        self.faults = [Fault.from_dict(f) for f in cfg.faults]
+        self.bus, self.bus_faults = wrap(self.bus, self.faults, cfg.period, cfg.mode == "lockstep",
+                                         on_event=lambda kind, **f: self.telemetry.event(kind, **f))
+        self.drives = cfg.drive_description()
         self.master = DriveMaster(self.bus, self.profile, cfg.period, heartbeat_ms=cfg.heartbeat_ms,
-                                  consumer_timeout_ms=cfg.consumer_timeout_ms)
-        self.core = ControllerCore(cfg.controller, cfg.contour, cfg.period, gain_scale=cfg.gain_scale)
+                                  consumer_timeout_ms=cfg.consumer_timeout_ms, drives=self.drives)
+        self.core = ControllerCore(cfg.controller, cfg.contour, cfg.period, units=self.drives.axes,
+                                   gain_scale=cfg.gain_scale, gains=load_run_gains(cfg))
         helpers_off_loop_cpu(cfg, cfg.controller_cpu)
-        self.telemetry = Telemetry(cfg, "controller")
-        self.cyclic = CyclicMaster(self.bus, self.profile, self.core, cfg.cycles, spin_s=cfg.poll_us * 1e-6,
-                                   publish=self.telemetry.push)
+        self.telemetry = RoleTelemetry(cfg, "controller")
+        # polling pays across processes; between threads of one process it only fights for the GIL
+        spin_s = 0.0 if self.bus_config.in_process else cfg.poll_us * 1e-6
+        self.cyclic = CyclicMaster(self.bus, self.profile, self.core, cfg.cycles, spin_s=spin_s,
+                                   record_path=Path(cfg.out) / "controller.rec" if cfg.out and not dry_run else None,
+                                   publish=self.telemetry.push,
+                                   limits=Limits.from_dict({**self.drives.envelope, **cfg.envelope}))
+        self.cyclic.slow_every, self.cyclic.slow_us = cfg.slow_every, cfg.slow_us
+        self.cyclic.detections.on_event = lambda **record: self.telemetry.event("detected", **record)
         self.setup_report = ""
+        self.outcome = "completed"
+        self.stop_reason = None
+        self.stop_cycle = None
+
+    def done_report(self) -> dict:
+        """What the controller tells `hil run` at the end: counts, outcome, its stop, what it
+        detected, what its bus layer injected."""
+        return {"cycles": self.cyclic.k, "counts": self.cyclic.counts, "outcome": self.outcome,
+                "reason": self.stop_reason, "stop_cycle": self.stop_cycle,
+                "detections": self.cyclic.detections.to_list(),
+                "confirmed_disabled": self.master.confirmed_disabled,
+                "bus_faults": self.bus_faults.stats() if self.bus_faults else [],
+                "bus_errors": self.bus_faults.bus_errors if self.bus_faults else 0}
+
+    def dry_run(self) -> dict:
+        """Boot, read and check the drives, say what would be set; enable nothing (hil run
+        --dry-run). Returns the report, JSON-ready."""
+        try:
+            report = self.master.dry_run(self.cfg.boot_timeout)
+        finally:
+            self.telemetry.close()
+            if self.close_bus:
+                self.bus.shutdown()
+        for entry in report["found"]:
+            for ax in entry["axes"]:
+                ax["objects"] = {f"0x{i:04X}:{s:02X}": v for (i, s), v in ax["objects"].items()}
+        return report
 
     def run(self, progress=None, on_enabled=None) -> None:
         cfg, bus = self.cfg, self.bus
@@ -42,23 +94,21 @@ class ControllerRole:
             tel.event("boot", nodes=list(self.profile.node_ids), bus=cfg.bus.get("interface"))
             self.master.boot(cfg.boot_timeout)
             booted = True
-            tel.event("state", state="OPERATION ENABLED", nodes=list(self.profile.node_ids))
+            self.cyclic.set_profile(self.master.profile)  # what the drives were configured with
+            tel.event("state", state="OPERATION ENABLED", nodes=list(self.profile.node_ids),
+                      tpdo_stamped=self.master.profile.stamped)
             if on_enabled:
                 on_enabled()
-            # kernel filters where the kernel filters (socketcan); elsewhere python-can would filter in
-            # Python, and a recv(0) that meets a filtered frame (udp_multicast loops our own frames
-            # back) returns None with more frames queued behind it: the cyclic path filters itself
-            if cfg.bus.get("interface") == "socketcan":
+            if self.bus_config.kernel_filters:
                 bus.set_filters(cs.controller_can_filters(self.profile))
             if cfg.mode == "realtime":
-                from hil.realtime import GIL_SWITCH_S, DeadlineClock, NaiveClock, format_setup, setup_realtime
-
                 self.setup_report = format_setup(setup_realtime(priority=cfg.rt_priority or None,
                                                                 cpu=cfg.controller_cpu))
                 log.info("real-time setup:\n%s", self.setup_report)
                 sys.setswitchinterval(GIL_SWITCH_S)
-                # The n-th SYNC is due at t0 + n Ts: after a stall the late ones go out at once
-                clock = NaiveClock(cfg.period) if cfg.clock == "naive" else DeadlineClock(cfg.period, catch_up=True)
+                # SYNC k is due at t0 + k Ts; ticks missed in a stall are skipped, never sent in a burst
+                clock = (NaiveClock(cfg.period) if cfg.clock == "naive"
+                         else DeadlineClock(cfg.period, catch_up=cfg.clock == "catchup"))
                 if cfg.pipeline:
                     self.cyclic.run_pipelined(clock, progress=progress)
                 else:
@@ -66,20 +116,27 @@ class ControllerRole:
             else:
                 self.cyclic.run_lockstep(progress=progress)
             clean = True
+        except EnvelopeStop as exc:
+            self.outcome, self.stop_reason, self.stop_cycle = "envelope", str(exc), exc.k
+            tel.event("envelope", cycle=exc.k, reason=exc.reason)
+            raise
         except Exception as exc:
-            tel.event("fault", error=str(exc))
+            self.outcome, self.stop_reason = "fault", getattr(exc, "reason", str(exc))
+            self.stop_cycle = getattr(exc, "k", None)
+            tel.event("fault", error=str(exc), cycle=self.stop_cycle)
             raise
         finally:
             self.master.cycles_done = self.cyclic.last_k + 1
             if booted or not clean:
                 try:
-                    self.master.shutdown(verify=clean)
+                    self.master.shutdown(verify=clean, confirm=booted and not clean)
                 except Exception as exc:  # the drives may be gone already
                     log.warning("shutdown: %s", exc)
             try:
-                tel.event("end", cycles=self.cyclic.k, clean=clean, counts=self.cyclic.counts)
+                tel.event("end", cycles=self.cyclic.k, clean=clean, counts=self.cyclic.counts,
+                          outcome=self.outcome)
                 self.telemetry_stats = tel.close()
             except Exception as exc:  # telemetry must never keep the drives enabled
                 log.warning("telemetry: %s", exc)
-            if self.own_bus:
+            if self.close_bus:
                 self.bus.shutdown()

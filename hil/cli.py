@@ -3,10 +3,30 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import sys
 from pathlib import Path
 
-from .config import CONTOUR_NAMES, CONTROLLERS, SETS, ConfigError, RunConfig
+from controller_rt.laws.gains_file import load_run_gains
+from hil.command import call
+from hil.config import (
+    CONTOUR_NAMES,
+    CONTROLLERS,
+    PAPER_PERIOD_S,
+    SETS,
+    BusConfig,
+    RunConfig,
+    load_config,
+    parse_nodes,
+    schema_json,
+)
+from hil.errors import ConfigError
+from hil.experiments import run as hilrun
+from hil.experiments.paper import run_paper
+from hil.experiments.reference import Interrupted, stream_reference
+from hil.faults import fault_list, format_fault_record
+from hil.role import EXIT_FAULT_STOP, EXIT_PROTECTIVE_STOP
+from hil.rt.verdict import verdict_line
 
 
 def _add_case_arguments(p: argparse.ArgumentParser, single: bool = True) -> None:
@@ -14,17 +34,35 @@ def _add_case_arguments(p: argparse.ArgumentParser, single: bool = True) -> None
         p.add_argument("--controller", choices=CONTROLLERS, default="dcarc")
         p.add_argument("--contour", choices=CONTOUR_NAMES, default="circle")
         p.add_argument("--set", type=int, choices=SETS, default=1, dest="set_number")
-    p.add_argument("--duration", type=float, default=6.5, help="seconds of simulated time (default 6.5)")
-    p.add_argument("--period", type=float, default=0.0002, help="control period Ts [s] (default 0.0002)")
+    p.add_argument("--duration", type=duration, default=6.5,
+                   help="seconds of simulated time (default 6.5); inf or none: until Ctrl-C or a fault")
+    p.add_argument("--period", type=float, default=PAPER_PERIOD_S, help=f"control period Ts [s] (default {PAPER_PERIOD_S})")
     p.add_argument("--fmu", default=None, help="a plant FMU with the bench's variable names (default: build ours)")
     p.add_argument("--fmi", type=int, choices=(2, 3), default=2, help="FMI version of our FMU (default 2)")
+    p.add_argument("--drives", default="bench", metavar="NAME|FILE",
+                   help="the drive description (hil.drives): bench (default), drive-1ms, drive-250us, or a TOML file")
+    p.add_argument("--sim-drives", default=None, metavar="NAME|FILE",
+                   help="the simulated drives' own description (default: --drives); a different one is refused at boot")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="override a plant FMU parameter, repeatable (e.g. --param cog1_x=0)")
     p.add_argument("--pipeline", action="store_true",
                    help="two periods of transport delay, as the pipelined realtime loop has (run: realtime only)")
     p.add_argument("--rescale-gains", action="store_true",
                    help="scale the paper's gains (tuned for 0.2 ms) to the period: bandwidth x 0.2 ms / period")
+    if single:  # a gains file is for one controller
+        p.add_argument("--gains", default=None, metavar="FILE",
+                       help="a gains file for the controller and the period (hil tune) in place of the paper's gains")
     p.add_argument("--out", required=True, help="output directory")
+
+
+def duration(text: str) -> float:
+    """--duration: seconds, or inf / none for a run with no end."""
+    if text.strip().lower() in ("inf", "none", "infinity"):
+        return float("inf")
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds, inf or none") from None
 
 
 def _parse_params(items: list[str]) -> dict[str, float]:
@@ -41,7 +79,10 @@ def _parse_params(items: list[str]) -> dict[str, float]:
 
 
 def _config(args) -> RunConfig:
-    return RunConfig(
+    gains = getattr(args, "gains", None)
+    if gains and getattr(args, "rescale_gains", False):
+        raise ConfigError("--gains and --rescale-gains: a gains file is designed for its period; choose one")
+    cfg = RunConfig(
         controller=getattr(args, "controller", "dcarc"),
         contour=getattr(args, "contour", "circle"),
         set=getattr(args, "set_number", 1),
@@ -51,16 +92,22 @@ def _config(args) -> RunConfig:
         fmi_version=args.fmi,
         plant_parameters=_parse_params(args.param),
         out=args.out,
-        gain_scale=(0.0002 / args.period) if getattr(args, "rescale_gains", False) else 1.0,
+        gain_scale=(PAPER_PERIOD_S / args.period) if getattr(args, "rescale_gains", False) else 1.0,
         pipeline=getattr(args, "pipeline", False),
+        drives=getattr(args, "drives", None) or "bench",
+        sim_drives=getattr(args, "sim_drives", None),
+        # the roles run in another directory: the file by its absolute path
+        gains=str(Path(gains).resolve()) if gains else None,
     ).validate()
+    if gains:
+        load_run_gains(cfg)  # a bad file: one line naming it and the key, before any process starts
+    return cfg
 
 
 def cmd_reference(args) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
-    from .reference import Interrupted, run_reference, write_run
 
     cfg = _config(args)
     out = Path(args.out)
@@ -68,12 +115,10 @@ def cmd_reference(args) -> int:
     with Progress(console=console, transient=True) as bar:
         task = bar.add_task(f"{cfg.controller} {cfg.contour} set {cfg.set}", total=cfg.cycles)
         try:
-            cycles = run_reference(cfg, progress=lambda n: bar.update(task, advance=n))
+            idx = stream_reference(out, cfg, progress=lambda n: bar.update(task, advance=n))
         except Interrupted as exc:
-            write_run(out, cfg, exc.cycles)
-            console.print(f"interrupted: wrote the {exc.cycles.size} completed cycles to {out}")
+            console.print(f"interrupted: wrote the {exc.cycles} completed cycles and their indexes to {out}")
             return 130
-    idx = write_run(out, cfg, cycles)
     st = idx["settled"]
     print(f"{cfg.controller} {cfg.contour} set {cfg.set}: {idx['cycles']} cycles; "
           f"εc,rms {idx['ec_rms_um']:.2f} µm, εcM {idx['ec_max_um']:.2f} µm; "
@@ -85,11 +130,11 @@ def cmd_reference(args) -> int:
 def cmd_paper(args) -> int:
     from rich.console import Console
 
-    from .paper import run_paper
 
     cfg = _config(args)
     out = Path(args.out)
-    results = run_paper(cfg, out, jobs=args.jobs, console=Console(stderr=True))
+    results = run_paper(cfg, out, jobs=args.workers or args.jobs, console=Console(stderr=True),
+                        scheduler=args.scheduler)
     for contour, number in (("circle", 1), ("ellipse", 2)):
         print((out / f"table{number}.md").read_text())
     print(f"{len(results)} cases -> {out / 'results.json'}")
@@ -100,25 +145,25 @@ def cmd_run(args) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
-    from . import run as hilrun
-    from .bus import BusConfig
 
     cfg = _config(args)
     cfg.mode, cfg.profile, cfg.allow_overload = args.mode, args.profile, args.allow_overload
     cfg.telemetry_hub = None if args.no_telemetry else args.telemetry
     cfg.rt_priority, cfg.controller_cpu, cfg.plant_cpu = args.rt_priority, args.controller_cpu, args.plant_cpu
     cfg.clock = args.clock
+    cfg.faults = [f.to_dict() for f in fault_list(args.fault, args.faults)]
     if args.nodes:
-        try:
-            cfg.node_ids = [int(n, 0) for n in args.nodes.split(",")]
-        except ValueError:
-            raise ConfigError(f"--nodes: {args.nodes!r} is not a comma-separated list of node IDs") from None
+        cfg.node_ids = parse_nodes(args.nodes)
     cfg.validate()
     physical = BusConfig(bitrate=args.bitrate, data_bitrate=args.data_bitrate)
     bus = BusConfig.parse(args.bus, bitrate=args.bitrate, data_bitrate=args.data_bitrate) if args.bus else None
     out = Path(args.out)
     console = Console(stderr=True)
     cfg, busload = hilrun.prepare(cfg, physical, bus)
+    if args.dry_run:
+        report = hilrun.dry_run(cfg, out)
+        print(format_dry_run(report))
+        return 0 if report["verdict"].startswith("the drives match") else 1
     console.print(f"bus {cfg.bus['interface']}:{cfg.bus['channel']}, profile {cfg.profile}, "
                   f"{cfg.mode}, worst-case bus load {100 * busload['load']:.1f} % of {cfg.period * 1e6:.0f} µs")
     with Progress(console=console, transient=True) as bar:
@@ -127,13 +172,48 @@ def cmd_run(args) -> int:
         try:
             idx = hilrun.run(cfg, out, busload, progress=lambda k: bar.update(task, completed=k))
         except hilrun.RunError as exc:
+            if exc.outcome in ("fault", "envelope"):
+                console.print(f"[yellow]hil run: {exc}[/yellow]")
+                if exc.indexes and "faults" in exc.indexes:
+                    print(format_fault_record(exc.indexes["faults"]))
+                return EXIT_FAULT_STOP if exc.outcome == "fault" else EXIT_PROTECTIVE_STOP
             console.print(f"[red]hil run: failed:[/red] {exc}")
             return 1
     st = idx["settled"]
-    print(f"{cfg.controller} {cfg.contour} set {cfg.set} over {cfg.bus['interface']} ({cfg.mode}): "
+    timing = idx.get("timing", {})
+    valid = timing.get("valid", True)
+    print(f"{verdict_line(valid, timing.get('invalid_reasons', []))} — "
+          f"{cfg.controller} {cfg.contour} set {cfg.set} over {cfg.bus['interface']} ({cfg.mode}): "
           f"{idx['cycles']} cycles; εc,rms {idx['ec_rms_um']:.2f} µm, εcM {idx['ec_max_um']:.2f} µm; "
           f"settled εc,rms {st['ec_rms_um']:.2f} µm; late RPDOs {idx['late_rpdo']}, overruns {idx['overruns']} "
           f"-> {out / 'indexes.json'}")
+    if "faults" in idx:
+        print(format_fault_record(idx["faults"]))
+    return 1 if args.strict and not valid else 0
+
+
+def format_dry_run(report: dict) -> str:
+    lines = [f"drive description {report['description']!r}, period {report['period_us']} µs"]
+    for entry in report["found"]:
+        lines.append(f"node {entry['node']}: device type 0x{entry['device_type']:08X}")
+        for ax in entry["axes"]:
+            shown = ", ".join(f"{k} = {'—' if v is None else v}" for k, v in ax["objects"].items())
+            lines.append(f"  axis {ax['axis']}: {shown}")
+    for node, items in report["would_set"].items():
+        lines.append(f"node {node} would get: " + ("; ".join(items) or "nothing beyond the standard set-up"))
+    lines.append(report["verdict"])
+    return "\n".join(lines)
+
+
+def cmd_config(args) -> int:
+    if args.schema:
+        print(json.dumps(schema_json(), indent=2))
+        return 0
+    if not args.file:
+        raise ConfigError("hil config: give a run configuration FILE to check, or --schema")
+    cfg = load_config(args.file)
+    print(f"{args.file}: a valid run configuration ({cfg.controller} {cfg.contour} set {cfg.set}, "
+          f"{cfg.mode}, {cfg.duration:g} s at {cfg.period * 1e3:g} ms)")
     return 0
 
 
@@ -147,7 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("paper", help="all 18 cases of the paper, tables and figures")
     _add_case_arguments(p, single=False)
-    p.add_argument("--jobs", type=int, default=None, help="parallel cases (default: one per core)")
+    p.add_argument("--jobs", type=int, default=None, help="parallel cases (default: one per core); as --workers")
+    p.add_argument("--workers", type=int, default=None, help="local Dask worker processes (default: one per core)")
+    p.add_argument("--scheduler", default="local", help="'local' (default) or tcp://HOST:PORT of a Dask scheduler")
     p.set_defaults(func=cmd_paper)
 
     p = sub.add_parser("run", help="plant, controller (and logger) as processes over CAN")
@@ -155,8 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--profile", choices=("classical", "fd"), default="fd")
     p.add_argument("--bus", default=None,
-                   help="INTERFACE[:CHANNEL]: socketcan:vcan0, socketcan:can0, udp_multicast (in a private "
-                        "namespace, as root); default: an existing vcan/can, else vcan0 if it can be made, else udp_multicast")
+                   help="INTERFACE[:CHANNEL]: socketcan:vcan0, socketcan:can0, hostbus (processes of this "
+                        "machine, no root), udp_multicast (in a private namespace, as root); default: an "
+                        "existing vcan/can interface, else hostbus")
     p.add_argument("--nodes", default=None, help="node IDs, comma separated (classical: x,y; fd: one)")
     p.add_argument("--bitrate", type=int, default=1_000_000, help="physical nominal bitrate the schedule must fit")
     p.add_argument("--data-bitrate", type=int, default=8_000_000, help="physical CAN FD data bitrate")
@@ -169,21 +252,40 @@ def build_parser() -> argparse.ArgumentParser:
                    help="realtime mode: SCHED_FIFO priority of the controller (the plant gets one less); 0 for none")
     p.add_argument("--controller-cpu", type=int, default=1, help="realtime mode: CPU of the controller's loop")
     p.add_argument("--plant-cpu", type=int, default=0, help="realtime mode: CPU of the plant")
-    p.add_argument("--clock", choices=("deadline", "naive"), default="deadline",
-                   help="realtime loop: absolute deadlines (default), or the deliberately naive sleep(Ts)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit non-zero when the run's timing verdict is INVALID (indexes.json timing.valid)")
+    p.add_argument("--clock", choices=("deadline", "naive", "catchup"), default="deadline",
+                   help="realtime loop: absolute deadlines, missed ticks skipped (default); the deliberately broken "
+                        "naive sleep(Ts) loop, or catchup (missed SYNCs sent in a burst after a stall)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="boot the drives, read and check them against the description, print what would be set; "
+                        "enable nothing")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault, e.g. drop:frames=TPDO,at=1.0,burst=5 (repeatable; grammar: hil faults "
+                        "grammar, docs/faults.md)")
+    p.add_argument("--faults", default=None, metavar="FILE.toml", help="a fault scenario (version = 1, [[fault]] tables)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("config", help="check a run configuration file, or print the configuration's schema")
+    p.add_argument("file", nargs="?", help="a run configuration (JSON), as hil run writes it")
+    p.add_argument("--schema", action="store_true", help="print every field's type, range, unit and default")
+    p.set_defaults(func=cmd_config)
 
     # commands whose module has add_arguments(parser) and run(args)
     for name, module, text in (
-            ("bench", "hil.bench", "benchmarks: figures, not pass/fail"),
-            ("study", "hil.study", "hil study period: contour error against the period"),
-            ("vcan-test", "hil.vcan", "run the tests marked vcan on a real vcan0 (natively or in a VM)"),
-            ("decode", "hil.decode", "decode a CAN capture (candump -l) into per-cycle counts and commands"),
-            ("logger", "hil.logger", "record a run's telemetry to MCAP, then indexes.json and report.md"),
-            ("report", "hil.report", "recompute indexes.json, report.md and plots from a recording"),
-            ("monitor", "hil.monitor", "live terminal view of the current or a named run"),
+            ("bench", "hil.experiments.bench", "benchmarks: figures, not pass/fail"),
+            ("study", "hil.experiments.study", "hil study period: contour error against the period"),
+            ("tune", "hil.experiments.tune", "gains for a control period from the nominal model, with margins"),
+            ("faults", "hil.experiments.fault_matrix", "the standard fault matrix, or the fault grammar"),
+            ("campaign", "hil.experiments.campaign", "a test campaign (TOML) on Dask: cases, table, criteria"),
+            ("vcan-test", "hil.ci.vcan_runner", "run the tests marked vcan on a real vcan0 (natively or in a VM)"),
+            ("decode", "hil.can.decode", "decode a CAN capture (candump -l) into per-cycle counts and commands"),
+            ("logger", "hil.telemetry.logger", "record a run's telemetry to MCAP, then indexes.json and report.md"),
+            ("report", "hil.telemetry.report", "recompute indexes.json, report.md and plots from a recording"),
+            ("monitor", "hil.telemetry.monitor", "live terminal view of the current or a named run"),
+            ("view", "hil.telemetry.view", "watch a run live in Rerun or Foxglove, or a recording"),
             ("build-fmu", "plant_fmu.build", "build the gantry FMUs (FMI 2.0 and 3.0) into the cache"),
-            ("busload", "hil.busload", "worst-case bus time of one cycle's CANopen frames")):
+            ("busload", "hil.can.busload", "worst-case bus time of one cycle's CANopen frames")):
         mod = importlib.import_module(module)
         p = sub.add_parser(name, help=text)
         mod.add_arguments(p)
@@ -194,22 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except KeyboardInterrupt:
-        print("hil: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # a clear one-line error for every expected failure
-        from plant_fmu.build import FMUBuildError
-        from plant_fmu.fmu import FMUError
-
-        from .bus import BusError
-        from .netns import NamespaceError
-
-        if isinstance(exc, (ConfigError, FMUError, FMUBuildError, BusError, NamespaceError, ValueError, OSError)):
-            print(f"hil {args.command}: error: {exc}", file=sys.stderr)
-            return 2
-        raise
+    return call(f"hil {args.command}", args.func, args)
 
 
 if __name__ == "__main__":

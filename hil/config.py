@@ -1,9 +1,19 @@
 """One configuration object for a run. The CLI builds it; every role receives it (as JSON)."""
 from __future__ import annotations
 
+import difflib
+import functools
 import json
-from dataclasses import asdict, dataclass, field, fields
-from typing import Any
+import math
+import typing
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import ConfigDict, Field, TypeAdapter, ValidationError, create_model
+
+from hil.drives import DriveDescription, load_description
+from hil.errors import BusError, ConfigError
 
 CONTROLLERS = ("pid", "arc", "dcarc")
 CONTOUR_NAMES = ("circle", "ellipse")
@@ -15,11 +25,12 @@ PAYLOAD_SET2_KG = 5.2
 SET3_DISTURBANCE_V = 0.6
 SET3_ON_S, SET3_OFF_S = 1.86, 4.86
 
+PAPER_PERIOD_S = 0.0002   # Ts of the paper's experiments, the period its gains are tuned for
 ENCODER_RESOLUTION_M = 0.5e-6
+SETTLED_FROM_S = 0.5      # every contour starts at rest while the reference moves: `settled` skips that
 
-
-class ConfigError(ValueError):
-    """A bad configuration value; the message names the field."""
+BUS_INTERFACES = ("socketcan", "hostbus", "udp_multicast", "virtual")
+UDP_GROUP = "239.74.163.2"  # python-can's default IPv4 group, kept inside the namespace
 
 
 @dataclass(frozen=True)
@@ -30,11 +41,21 @@ class ExperimentSet:
     d_on_s: float
     d_off_s: float
 
-    def disturbance(self, t: float) -> tuple[float, float]:
-        """(d_x, d_y) [V] at time t."""
-        if self.d_y_V and self.d_on_s <= t < self.d_off_s:
+    def disturbance(self, k: int, period: float) -> tuple[float, float]:
+        """(d_x, d_y) [V] applied from SYNC k on. Switched on the cycle index, so that every role
+        (reference, plant, lockstep or realtime) switches in the same cycle: on from the first k
+        with k Ts >= d_on_s, off from the first k with k Ts >= d_off_s."""
+        if self.d_y_V and _first_cycle(self.d_on_s, period) <= k < _first_cycle(self.d_off_s, period):
             return 0.0, self.d_y_V
         return 0.0, 0.0
+
+
+def _first_cycle(t: float, period: float) -> int:
+    """The first cycle index k with k * period >= t (to within 1e-9 of a period)."""
+    return math.ceil(t / period - 1e-9)
+
+
+_SECTION: dict = {}
 
 
 def experiment_set(number: int) -> ExperimentSet:
@@ -47,75 +68,174 @@ def experiment_set(number: int) -> ExperimentSet:
     raise ConfigError(f"set: unknown test set {number!r}; choose 1, 2 or 3")
 
 
+@dataclass(frozen=True)
+class BusConfig:
+    interface: Annotated[Literal[BUS_INTERFACES], _f(0, desc="the python-can interface")] = "virtual"
+    channel: Annotated[str, _f(0, desc="its channel (vcan0, a hostbus name, a multicast group, ...)",
+                               min_length=1)] = "hil"
+    fd: Annotated[bool, _f(0, desc="CAN FD frames")] = True
+    # The physical bus the user deploys on; vcan has no bit timing, so the schedule is checked
+    # against these figures.
+    bitrate: Annotated[int, _f(0, "bit/s", "nominal bit rate of the physical bus", gt=0, le=1_000_000)] = 1_000_000
+    data_bitrate: Annotated[int, _f(0, "bit/s", "CAN FD data bit rate", gt=0, le=12_000_000)] = 8_000_000
+    netns: Annotated[str | None, _f(0, desc="set by hil run when it made a private namespace")] = None
+
+    @classmethod
+    def parse(cls, spec: str, **kw) -> "BusConfig":
+        interface, _, channel = spec.partition(":")
+        if interface not in BUS_INTERFACES:
+            raise BusError(f"bus {spec!r}: interface {interface!r} is not one of {', '.join(BUS_INTERFACES)}")
+        if not channel:
+            channel = {"socketcan": "vcan0", "hostbus": "hil", "udp_multicast": UDP_GROUP, "virtual": "hil"}[interface]
+        return cls(interface=interface, channel=channel, **kw)
+
+    @property
+    def spec(self) -> str:
+        return f"{self.interface}:{self.channel}"
+
+    @property
+    def in_process(self) -> bool:
+        """Both roles run as threads of one process (python-can `virtual`): polling for a frame only
+        fights the other role for the GIL."""
+        return self.interface == "virtual"
+
+    @property
+    def kernel_filters(self) -> bool:
+        """The bus filters received frames below Python (socketcan: kernel filters). Elsewhere
+        python-can filters in Python, and a recv(0) that meets a filtered-out frame returns None
+        with more frames queued behind it, so the cyclic path filters for itself. The host
+        transport filters inside the bus with the same semantics."""
+        return self.interface in ("socketcan", "hostbus")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _f(default, unit: str = "", desc: str = "", **constraints):
+    """The pydantic field metadata of one configuration field: its range, unit and description."""
+    extra = {"unit": unit} if unit else None
+    return Field(description=desc, json_schema_extra=extra, **constraints)
+
+
+@dataclass(frozen=True)
+class EnvelopeLimits:
+    """The master's safety envelope (controller_rt.envelope). Defaults well outside every lockstep
+    case of the paper's matrix (worst: following error 3.2 mm, contour error 99 µm, speed 1.09
+    m/s, all PID on the ellipse with the payload), and well inside the gantry's travel."""
+
+    contour_error_m: Annotated[float, _f(0, "m", "|eps_c| limit", gt=0)] = 1e-3
+    following_error_m: Annotated[float, _f(0, "m", "|q - q_d| limit", gt=0)] = 10e-3
+    speed_mps: Annotated[float, _f(0, "m/s", "|q'| limit", gt=0)] = 2.0
+    x_range_m: Annotated[tuple[float, float], _f(0, "m", "software position limits of x")] = (-0.3, 0.3)
+    y_range_m: Annotated[tuple[float, float], _f(0, "m", "software position limits of y")] = (-0.1, 0.5)
+    stale_cycles: Annotated[int, _f(0, desc="cycles in a row without a fresh TPDO (25: 5 ms at 0.2 ms)",
+                                    ge=1)] = 25
+
+    @classmethod
+    def from_dict(cls, data: dict | None) -> "EnvelopeLimits":
+        data = dict(data or {})
+        check(cls, data)
+        return cls(**{k: tuple(v) if k.endswith("_range_m") else v for k, v in data.items()})
+
+
 @dataclass
 class RunConfig:
-    controller: str = "dcarc"
-    contour: str = "circle"
-    set: int = 1
-    duration: float = 6.5
-    period: float = 0.0002
-    mode: str = "lockstep"
-    profile: str = "fd"
-    fmu: str | None = None  # path to a user FMU; None builds ours
-    fmi_version: int = 2
-    plant_parameters: dict[str, float] = field(default_factory=dict)
-    out: str | None = None
-    # Bandwidth scale of the paper's gains (controller_rt.laws.gains.rescaled); the paper's gains
-    # are for Ts = 0.2 ms, `--rescale-gains` sets 0.2 ms / period.
-    gain_scale: float = 1.0
-    # The bus (see hil.bus.BusConfig): interface, channel, fd, and the physical bitrates the
-    # schedule is checked against.
-    bus: dict[str, Any] = field(default_factory=dict)
-    node_ids: list[int] | None = None  # classical: one per axis (default 1, 2); fd: one (default 1)
-    allow_overload: bool = False  # run a schedule that would not fit the configured physical bus
-    heartbeat_ms: int = 100
-    consumer_timeout_ms: int = 1000
-    boot_timeout: float = 10.0
-    run_id: str | None = None
-    # The Zenoh hub `hil run` hosts in its logger (None: no telemetry), and the endpoints the
-    # roles connect to (set by `hil run`); see hil.telemetry. Loopback only.
-    telemetry_hub: str | None = "tcp/127.0.0.1:7447"
-    telemetry_connect: list[str] | None = None
-    # Receivers poll for this long before they block (µs). Waking a blocked process costs 35-50 µs
-    # here; polling wins only where a core is free for each spinning process.
-    poll_us: int = 0
-    rt_priority: int | None = None  # SCHED_FIFO priority of the controller (plant: one less)
-    clock: str = "deadline"  # "naive": time.sleep(Ts) with no deadline arithmetic, to show it fails
-    pipeline: bool = False  # realtime: the law uses the TPDO of the previous SYNC (two periods of delay)
-    controller_cpu: int | None = None
-    plant_cpu: int | None = None
+    """Every field with its type, range and unit, in one place (pydantic validates a file, the
+    CLI's values and the compose file's commands against it; `hil config --schema` prints it)."""
+
+    controller: Annotated[Literal["pid", "arc", "dcarc"], _f(0, desc="the control law (C1, C2, C3)")] = "dcarc"
+    contour: Annotated[Literal["circle", "ellipse"], _f(0, desc="the desired contour, eq. (39) or (40)")] = "circle"
+    set: Annotated[Literal[1, 2, 3], _f(0, desc="the paper's test set (Section VI)")] = 1
+    duration: Annotated[float, _f(0, "s", "simulated time; inf: until Ctrl-C or a fault", gt=0)] = 6.5
+    period: Annotated[float, _f(0, "s", "control period Ts", gt=0, le=0.01)] = PAPER_PERIOD_S
+    mode: Annotated[Literal["lockstep", "realtime"], _f(0, desc="virtual time, or SYNC on the wall clock")] = "lockstep"
+    profile: Annotated[Literal["classical", "fd"], _f(0, desc="the CAN schedule (hil.can.schedule)")] = "fd"
+    fmu: Annotated[str | None, _f(0, desc="a user FMU; None builds ours")] = None
+    fmi_version: Annotated[Literal[2, 3], _f(0, desc="FMI version of our FMU")] = 2
+    plant_parameters: Annotated[dict[str, float], _f(0, desc="FMU parameter overrides (names: README)")] = field(
+        default_factory=dict)
+    out: Annotated[str | None, _f(0, desc="output directory")] = None
+    # the paper's gains are for Ts = 0.2 ms; `--rescale-gains` sets 0.2 ms / period
+    gain_scale: Annotated[float, _f(0, desc="bandwidth scale of the paper's gains", gt=0, le=10)] = 1.0
+    bus: Annotated[dict[str, Any], _f(0, desc="the bus: BusConfig's fields")] = field(default_factory=dict)
+    node_ids: Annotated[list[Annotated[int, Field(ge=1, le=127)]] | None,
+                        _f(0, desc="CANopen node IDs: classical one per axis (1, 2), fd one (1)")] = None
+    allow_overload: Annotated[bool, _f(0, desc="run a schedule that does not fit the physical bus")] = False
+    heartbeat_ms: Annotated[int, _f(0, "ms", "the drives' producer heartbeat (0x1017)", ge=1, le=65535)] = 100
+    consumer_timeout_ms: Annotated[int, _f(0, "ms", "the drives' consumer time for the master (0x1016)", ge=1,
+                                            le=65535)] = 1000
+    boot_timeout: Annotated[float, _f(0, "s", "how long a drive may take to boot", gt=0, le=600)] = 10.0
+    run_id: Annotated[str | None, _f(0, desc="the run's id on the telemetry hub")] = None
+    telemetry_hub: Annotated[str | None, _f(0, desc="the Zenoh hub the logger hosts (loopback); None: no "
+                                                   "telemetry")] = "tcp/127.0.0.1:7447"
+    telemetry_connect: Annotated[list[str] | None, _f(0, desc="the endpoints the roles connect to")] = None
+    telemetry_credentials: Annotated[str | None, _f(0, desc="the run's credentials file (mode 0600, made by "
+                                                           "`hil run`): only the roles log in to publish")] = None
+    # waking a blocked process costs 35-50 µs here; polling wins only where each spinning process
+    # has a core
+    poll_us: Annotated[int, _f(0, "µs", "receivers poll this long before they block", ge=0, le=100_000)] = 0
+    rt_priority: Annotated[int | None, _f(0, desc="SCHED_FIFO priority of the controller (plant: one less)",
+                                          ge=0, le=98)] = None
+    # the deliberately broken loops the timing tests must fail: "naive" (time.sleep(Ts)),
+    # "catchup" (after a stall, the missed SYNCs in a burst)
+    clock: Annotated[Literal["deadline", "naive", "catchup"], _f(0, desc="the realtime loop's clock")] = "deadline"
+    slow_every: Annotated[int, _f(0, desc="a deliberately slow law: every Nth cycle ...", ge=0)] = 0
+    slow_us: Annotated[int, _f(0, "µs", "... spends this much longer", ge=0, le=1_000_000)] = 0
+    pipeline: Annotated[bool, _f(0, desc="realtime: the law uses the previous SYNC's TPDO (two periods of "
+                                         "delay)")] = False
+    controller_cpu: Annotated[int | None, _f(0, desc="CPU of the controller's loop", ge=0)] = None
+    plant_cpu: Annotated[int | None, _f(0, desc="CPU of the plant", ge=0)] = None
+    tpdo_stamp: Annotated[bool, _f(0, desc="map the SYNC counter echo and latch time stamp into the TPDO "
+                                           "where the drive has them")] = True
+    envelope: Annotated[dict[str, Any], _f(0, desc="the master's safety envelope: EnvelopeLimits' fields")] = field(
+        default_factory=dict)
+    faults: Annotated[list[dict[str, Any]], _f(0, desc="faults to inject (hil.faults, as hil run --fault parses "
+                                                     "them)")] = field(default_factory=list)
+    drives: Annotated[str, _f(0, desc="the master's drive description (hil.drives): a preset (bench, drive-1ms, "
+                                      "drive-250us) or a TOML file")] = "bench"
+    sim_drives: Annotated[str | None, _f(0, desc="the simulated drives' own description (default: drives); one "
+                                              "that differs is a mismatch the master refuses at boot")] = None
+    gains: Annotated[str | None, _f(0, desc="a gains file (hil tune) in place of the paper's gains")] = None
 
     def validate(self) -> "RunConfig":
-        if self.controller not in CONTROLLERS:
-            raise ConfigError(f"controller: {self.controller!r} is not one of {', '.join(CONTROLLERS)}")
-        if self.contour not in CONTOUR_NAMES:
-            raise ConfigError(f"contour: {self.contour!r} is not one of {', '.join(CONTOUR_NAMES)}")
-        experiment_set(self.set)
-        if not (self.period > 0 and self.period <= 0.01):
-            raise ConfigError(f"period: {self.period!r} s is outside (0, 0.01] s")
-        if not self.duration > 0:
-            raise ConfigError(f"duration: {self.duration!r} s must be positive")
-        if self.fmi_version not in (2, 3):
-            raise ConfigError(f"fmi_version: {self.fmi_version!r} must be 2 or 3")
-        if self.mode not in ("lockstep", "realtime"):
-            raise ConfigError(f"mode: {self.mode!r} must be lockstep or realtime")
-        if self.profile not in ("classical", "fd"):
-            raise ConfigError(f"profile: {self.profile!r} must be classical or fd")
+        """Check every field against the schema; a ConfigError names the field, the value and
+        what was expected."""
+        check(RunConfig, self.to_dict())
+        check(BusConfig, self.bus)
+        check(EnvelopeLimits, self.envelope)
+        self.drive_description()
+        sim = self.sim_drive_description()
+        if sim.x.position_unit_m != sim.y.position_unit_m:
+            raise ConfigError(f"sim_drives {sim.name!r}: the simulated axes need one position unit (the FMU has one "
+                              f"encoder), not {sim.x.position_unit_m:g} and {sim.y.position_unit_m:g} m")
         return self
 
     @property
-    def cycles(self) -> int:
-        return int(round(self.duration / self.period))
+    def cycles(self) -> int | None:
+        """Cycles in the run; None for a run with no end (duration inf: until Ctrl-C or a fault)."""
+        return None if math.isinf(self.duration) else int(round(self.duration / self.period))
 
     @property
     def experiment_set(self) -> ExperimentSet:
         return experiment_set(self.set)
 
     def plant_parameter_values(self) -> dict[str, float]:
-        """FMU parameters for this run: the set's payload, then the user's overrides."""
+        """FMU parameters for this run: the set's payload, the simulated drives' encoder (one
+        position unit of 0x6064), then the user's overrides."""
         params = {"payload_kg": self.experiment_set.payload_kg}
+        unit = self.sim_drive_description().x.position_unit_m
+        if unit != ENCODER_RESOLUTION_M:
+            params["encoder_resolution"] = unit
         params.update(self.plant_parameters)
         return params
+
+    def drive_description(self) -> DriveDescription:
+        """What the master believes about the drives (hil.drives)."""
+        return load_description(self.drives)
+
+    def sim_drive_description(self) -> DriveDescription:
+        """What the simulated drives are (their objects and their physics)."""
+        return load_description(self.sim_drives if self.sim_drives is not None else self.drives)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -124,9 +244,84 @@ class RunConfig:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "RunConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"unknown configuration field(s): {', '.join(unknown)}")
+    def from_dict(cls, data: dict[str, Any], required: tuple[str, ...] = ()) -> "RunConfig":
+        check(cls, data, required)
         return cls(**data).validate()
+
+
+# A run configuration file says which case it runs; the CLI has defaults for everything.
+FILE_REQUIRED = ("controller", "contour", "set", "duration", "period", "mode", "profile", "bus")
+
+
+def check(schema, data, required: tuple[str, ...] = ()) -> None:
+    """Validate `data` (a dict) against a configuration dataclass: a ConfigError naming each bad
+    field, its value and what was expected; an unknown field with a "did you mean"."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{schema.__name__}: expected an object of fields, got {type(data).__name__}")
+    problems = []
+    known = [f.name for f in fields(schema)]
+    data = _tuples(schema, data)
+    try:
+        _adapter(schema).validate_python(data)
+    except ValidationError as exc:
+        for err in exc.errors():
+            loc = ".".join(str(x) for x in err["loc"])
+            if err["type"] in ("unexpected_keyword_argument", "extra_forbidden"):
+                close = difflib.get_close_matches(str(err["loc"][0]), known, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else f" (known: {', '.join(known)})"
+                problems.append(f"{loc}: unknown field{hint}")
+            else:
+                problems.append(f"{loc}: {err.get('input')!r}: {err['msg']}")
+    problems += [f"{name}: missing (the file must say it)" for name in required if name not in data]
+    if problems:
+        prefix = "" if schema is RunConfig else f"{_SECTION.get(schema, schema.__name__)}."
+        raise ConfigError("; ".join(prefix + p for p in problems))
+
+
+def _tuples(schema, data: dict) -> dict:
+    """JSON and TOML have no tuples: a list where the field is a tuple is taken as one."""
+    hints = typing.get_type_hints(schema)
+    return {k: tuple(v) if isinstance(v, list) and typing.get_origin(hints.get(k)) is tuple else v
+            for k, v in data.items()}
+
+
+@functools.cache
+def _adapter(schema) -> TypeAdapter:
+    """A strict pydantic model with the dataclass's fields (their Annotated types, defaults)."""
+    hints = typing.get_type_hints(schema, include_extras=True)
+    model = create_model(f"{schema.__name__}Schema", __config__=ConfigDict(extra="forbid", strict=True),
+                         **{f.name: (hints[f.name], f.default if f.default is not MISSING else f.default_factory())
+                            for f in fields(schema)})
+    return TypeAdapter(model)
+
+
+def schema_json() -> dict:
+    """The JSON schema of the run configuration and its sections."""
+    return {name: _adapter(cls).json_schema() for name, cls in (("run", RunConfig), ("bus", BusConfig),
+                                                                ("envelope", EnvelopeLimits))}
+
+
+_SECTION.update({BusConfig: "bus", EnvelopeLimits: "envelope"})
+
+
+def load_config(path) -> RunConfig:
+    """The run configuration in a JSON file (as `hil run` writes it); errors name the file."""
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot read the run configuration: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the run configuration must be a JSON object")
+    try:
+        return RunConfig.from_dict(data, required=FILE_REQUIRED)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def parse_nodes(text: str) -> list[int]:
+    """`--nodes 1,2` -> [1, 2] (decimal or 0x hex)."""
+    try:
+        return [int(n, 0) for n in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"--nodes: {text!r} is not a comma-separated list of node IDs") from None

@@ -15,6 +15,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from hil.errors import ConfigError
+
 
 class ContourPoint(NamedTuple):
     """q_d and its first three time derivatives [m, m/s, m/s^2, m/s^3], and alpha with two derivatives."""
@@ -121,4 +123,4 @@ def get_contour(name: str) -> Ellipse:
     try:
         return CONTOURS[name]
     except KeyError:
-        raise ValueError(f"unknown contour {name!r}; choose one of {sorted(CONTOURS)}") from None
+        raise ConfigError(f"unknown contour {name!r}; choose one of {sorted(CONTOURS)}") from None

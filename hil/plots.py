@@ -10,7 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .contours import get_contour  # noqa: E402
+from hil.config import SETTLED_FROM_S
+from hil.contours import get_contour  # noqa: E402
 
 COLORS = {"pid": "tab:red", "arc": "tab:blue", "dcarc": "tab:green"}
 LABELS = {"pid": "C1 PID", "arc": "C2 ARC", "dcarc": "C3 DCARC"}
@@ -48,12 +49,98 @@ def contour_error(path: Path, title: str, traces: dict[str, dict]) -> None:
         ax.plot(tr["t"], tr["eps_c"] * 1e6, color=COLORS.get(name), lw=0.6)
         ax.set_ylabel(f"{LABELS.get(name, name)}\nεc [µm]")
         ax.grid(alpha=0.3)
-        lim = max(5.0, float(np.percentile(np.abs(tr["eps_c"][tr["t"] >= 0.5] * 1e6), 99.9)) * 1.3) \
-            if np.any(tr["t"] >= 0.5) else None
+        settled = tr["t"] >= SETTLED_FROM_S
+        lim = max(5.0, float(np.percentile(np.abs(tr["eps_c"][settled] * 1e6), 99.9)) * 1.3) \
+            if np.any(settled) else None
         if lim:
             ax.set_ylim(-lim, lim)
     axes[-1, 0].set_xlabel("t [s]")
-    axes[0, 0].set_title(title + " (y range set by t ≥ 0.5 s)")
+    axes[0, 0].set_title(title + f" (y range set by t ≥ {SETTLED_FROM_S:g} s)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+# -- one run's figures, from its per-cycle record (hil report) ---------------------------------
+
+def plot_xy(path: Path, contour: str, cycles: np.ndarray, label: str, magnify: float = 1000.0) -> None:
+    """Desired contour and the actual one with the normal error magnified."""
+    contour_xy(path, contour, {label: {"t": cycles["t"], "eps_c": cycles["eps_c"]}}, magnify,
+               title=f"{contour}: X-Y contour (contour error magnified {magnify:g}x)")
+
+
+def plot_error(path: Path, cycles: np.ndarray, title: str) -> None:
+    contour_error(path, title, {"run": {"t": cycles["t"], "eps_c": cycles["eps_c"]}})
+
+
+def plot_commands(path: Path, cycles: np.ndarray, title: str) -> None:
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot(cycles["t"], cycles["u_x"], lw=0.6, label="u_x")
+    ax.plot(cycles["t"], cycles["u_y"], lw=0.6, label="u_y")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("u [V]")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+THETA_LABELS = ["θ1 Mx", "θ2 My", "θ3 Bx", "θ4 By", "θ5 Ax", "θ6 Ay", "θ7 dnx", "θ8 dny"]
+
+
+def plot_theta(path: Path, cycles: np.ndarray, title: str) -> bool:
+    th = cycles["theta_hat"]
+    if th.size == 0 or np.all(np.isnan(th)):
+        return False  # PID: no estimates
+    fig, axes = plt.subplots(4, 2, figsize=(9, 7), sharex=True)
+    for i, ax in enumerate(axes.T.flat):
+        ax.plot(cycles["t"], th[:, i], lw=0.7)
+        ax.set_ylabel(THETA_LABELS[i], fontsize=8)
+        ax.ticklabel_format(axis="y", useOffset=False)
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+class PeakTrace:
+    """A run decimated for its figures in fixed memory: per bin of samples, the rows where eps_c
+    is smallest and largest, so peaks survive (never every Nth sample). When there are more than
+    `max_bins` bins, neighbouring bins merge and the bins double in size."""
+
+    def __init__(self, dtype: np.dtype, max_bins: int = 10_000):
+        self.max_bins = max_bins
+        self.size = 1  # samples per bin
+        self.bins = np.zeros((0, 2), dtype)  # (row of the minimum, row of the maximum)
+        self._tail = np.zeros(0, dtype)      # samples not yet a whole bin
+
+    def add(self, rows: np.ndarray) -> None:
+        rows = np.concatenate((self._tail, rows))
+        whole = rows.size // self.size * self.size
+        self._tail = rows[whole:]
+        if whole:
+            self.bins = np.concatenate((self.bins, self._pairs(rows[:whole].reshape(-1, self.size))))
+        while self.bins.shape[0] > self.max_bins:
+            n = self.bins.shape[0] // 2 * 2
+            merged = self._pairs(self.bins[:n].reshape(-1, 4))
+            self._tail = np.concatenate((self.bins[n:].reshape(-1), self._tail))
+            self.bins, self.size = merged, self.size * 2
+
+    @staticmethod
+    def _pairs(groups: np.ndarray) -> np.ndarray:
+        ec = groups["eps_c"]
+        i = np.arange(groups.shape[0])
+        lo = groups[i, np.nanargmin(np.where(np.isnan(ec), np.inf, ec), axis=1)]
+        hi = groups[i, np.nanargmax(np.where(np.isnan(ec), -np.inf, ec), axis=1)]
+        return np.stack((lo, hi), axis=1)
+
+    def rows(self) -> np.ndarray:
+        """The kept rows, in time order."""
+        out = np.concatenate((self.bins.reshape(-1), self._tail))
+        return out[np.argsort(out["t"], kind="stable")]

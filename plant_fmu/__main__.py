@@ -5,7 +5,8 @@ import argparse
 import logging
 import sys
 
-from hil.role import add_common_arguments, emit, exit_now, run_role, save_record
+from hil.role import add_common_arguments, emit, exit_now, run_role
+from hil.rt.setup import GIL_SWITCH_S, format_setup, setup_realtime
 
 log = logging.getLogger("hil.plant")
 
@@ -20,17 +21,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from hil.bus import BusError
-
-    from .build import FMUBuildError
-    from .fmu import FMUError
-    from .plant import Plant
 
     def start(cfg, keep):
+        from .plant import Plant  # heavy: imported once the configuration is known good
+
         plant = keep["role"] = Plant(cfg, exit_on_stop=not args.serve_forever)
         plant.open()
         if cfg.mode == "realtime" and (cfg.rt_priority or cfg.plant_cpu is not None):
-            from hil.realtime import GIL_SWITCH_S, format_setup, setup_realtime
 
             prio = max(1, cfg.rt_priority - 1) if cfg.rt_priority else None
             log.info("real-time setup:\n%s", format_setup(setup_realtime(priority=prio, cpu=cfg.plant_cpu)))
@@ -39,11 +36,11 @@ def main(argv: list[str] | None = None) -> int:
         plant.serve()
 
     def finish(cfg, plant, rc):
-        plant.close()
-        save_record(cfg.out, "plant", plant.record())
-        emit(event="done", cycles=plant.k, counts=plant.counts, rc=rc)
+        plant.rows.close()  # the record streamed to OUT/plant.rec as the cycles ran
+        emit(event="done", rc=rc, **plant.done_report())
+        plant.close()  # the bus, the FMU and the telemetry (which may take longest)
 
-    return run_role("plant", args, start, finish, (FMUError, FMUBuildError, BusError))
+    return run_role("plant", args, start, finish)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
+from hil.command import module_main
+from hil.config import ENCODER_RESOLUTION_M
+from hil.errors import ConfigError, FMUError
+
 __all__ = [
     "FMUBuildError", "Variable", "VARIABLES", "MODEL_IDENTIFIER", "SRC_DIR",
     "build_fmu", "ensure_fmu", "cache_dir", "source_hash", "guid_for",
@@ -41,7 +45,7 @@ WRAPPER_SOURCES = {2: "fmi2_gantry.c", 3: "fmi3_gantry.c"}
 TOKEN_HEADER = "gantry_token.h"
 
 
-class FMUBuildError(RuntimeError):
+class FMUBuildError(FMUError):
     """The FMU could not be built (missing tool or failed compile)."""
 
 
@@ -89,7 +93,7 @@ VARIABLES: tuple[Variable, ...] = (
     _p("cog2_phase_x", 30, 0.0, "rad", "x cogging phase, 2nd harmonic"),
     _p("cog2_phase_y", 31, 0.0, "rad", "y cogging phase, 2nd harmonic"),
     _p("u_max", 32, 10.0, "V", "command saturation"),
-    _p("encoder_resolution", 33, 0.5e-6, "m", "encoder count size"),
+    _p("encoder_resolution", 33, ENCODER_RESOLUTION_M, "m", "encoder count size"),
     _p("max_step", 34, 1e-5, "s", "max RK4 substep (<= 2e-5)"),
     _p("x0", 35, 0.0, "m", "initial x position"),
     _p("y0", 36, 0.0, "m", "initial y position"),
@@ -157,7 +161,7 @@ def _fmt(x: float) -> str:
 
 def model_description_xml(fmi_version: int, guid: str) -> str:
     if fmi_version not in (2, 3):
-        raise ValueError(f"fmi_version must be 2 or 3, not {fmi_version!r}")
+        raise ConfigError(f"fmi_version must be 2 or 3, not {fmi_version!r}")
     L: list[str] = ['<?xml version="1.0" encoding="UTF-8"?>']
     desc = quoteattr("Biaxial precision gantry plant, Hu, Yao & Wang 2010 eq. (5), RK4")
     tool = quoteattr("hil-bench plant_fmu/build.py")
@@ -294,7 +298,7 @@ def build_fmu(fmi_version: int, out_dir: Path | None = None) -> Path:
     ``out_dir`` it is written as ``out_dir/gantry_plant_fmi<v>.fmu``.  Always rebuilds.
     """
     if fmi_version not in (2, 3):
-        raise ValueError(f"fmi_version must be 2 or 3, not {fmi_version!r}")
+        raise ConfigError(f"fmi_version must be 2 or 3, not {fmi_version!r}")
     _check_tools()
     _check_vr_table()
     from fmpy.build import build_platform_binary
@@ -352,11 +356,16 @@ def build_fmu(fmi_version: int, out_dir: Path | None = None) -> Path:
 def ensure_fmu(fmi_version: int = 2) -> Path:
     """Return the cached FMU for the current sources, building it if needed."""
     if fmi_version not in (2, 3):
-        raise ValueError(f"fmi_version must be 2 or 3, not {fmi_version!r}")
+        raise ConfigError(f"fmi_version must be 2 or 3, not {fmi_version!r}")
     path = cache_dir() / _fmu_name(fmi_version, source_hash())
     if path.is_file():
         return path
     return build_fmu(fmi_version)
+
+
+def resolve_fmu(cfg) -> str:
+    """The run's FMU: the user's (`cfg.fmu`), or ours, built on first use."""
+    return cfg.fmu if cfg.fmu else str(ensure_fmu(cfg.fmi_version))
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -381,10 +390,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="hil build-fmu",
-                                     description="Build the gantry plant FMU(s).")
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return module_main("hil build-fmu", "Build the gantry plant FMU(s).", add_arguments, run, argv)
 
 
 if __name__ == "__main__":

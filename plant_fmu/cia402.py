@@ -61,55 +61,23 @@ from __future__ import annotations
 
 import enum
 
-__all__ = [
-    "State", "Command", "Cia402Drive",
-    "STATUSWORD_MASK", "STATUSWORD_VALUE", "state_from_statusword", "decode_command",
-    "CW_SWITCH_ON", "CW_ENABLE_VOLTAGE", "CW_QUICK_STOP", "CW_ENABLE_OPERATION",
-    "CW_FAULT_RESET", "CW_HALT",
-    "SW_READY_TO_SWITCH_ON", "SW_SWITCHED_ON", "SW_OPERATION_ENABLED", "SW_FAULT",
-    "SW_VOLTAGE_ENABLED", "SW_QUICK_STOP", "SW_SWITCH_ON_DISABLED", "SW_WARNING", "SW_REMOTE",
-    "SW_TARGET_REACHED", "SW_INTERNAL_LIMIT_ACTIVE", "SW_DRIVE_FOLLOWS_COMMAND",
-    "MODE_CSP", "MODE_CSV", "MODE_CST",
-    "CONTROLWORD_SHUTDOWN", "CONTROLWORD_SWITCH_ON", "CONTROLWORD_ENABLE_OPERATION",
-    "CONTROLWORD_DISABLE_VOLTAGE", "CONTROLWORD_QUICK_STOP", "CONTROLWORD_DISABLE_OPERATION",
-    "CONTROLWORD_FAULT_RESET",
-]
+__all__ = ["State", "Command", "Cia402Drive", "STATUSWORD_MASK", "STATUSWORD_VALUE",
+           "state_from_statusword", "decode_command"]
 
-# 0x6040 controlword bits
-CW_SWITCH_ON = 1 << 0
-CW_ENABLE_VOLTAGE = 1 << 1
-CW_QUICK_STOP = 1 << 2          # active low: 0 requests quick stop
-CW_ENABLE_OPERATION = 1 << 3
-CW_FAULT_RESET = 1 << 7
-CW_HALT = 1 << 8
-
-# Typical controlword values of the commands
-CONTROLWORD_SHUTDOWN = 0x06
-CONTROLWORD_SWITCH_ON = 0x07
-CONTROLWORD_DISABLE_OPERATION = 0x07
-CONTROLWORD_ENABLE_OPERATION = 0x0F
-CONTROLWORD_DISABLE_VOLTAGE = 0x00
-CONTROLWORD_QUICK_STOP = 0x02
-CONTROLWORD_FAULT_RESET = 0x80
-
-# 0x6041 statusword bits
-SW_READY_TO_SWITCH_ON = 1 << 0
-SW_SWITCHED_ON = 1 << 1
-SW_OPERATION_ENABLED = 1 << 2
-SW_FAULT = 1 << 3
-SW_VOLTAGE_ENABLED = 1 << 4
-SW_QUICK_STOP = 1 << 5           # active low: 0 while quick stop is active
-SW_SWITCH_ON_DISABLED = 1 << 6
-SW_WARNING = 1 << 7
-SW_REMOTE = 1 << 9
-SW_TARGET_REACHED = 1 << 10
-SW_INTERNAL_LIMIT_ACTIVE = 1 << 11
-SW_DRIVE_FOLLOWS_COMMAND = 1 << 12  # cyclic synchronous modes
-
-# 0x6060 / 0x6061 modes of operation
-MODE_CSP = 8
-MODE_CSV = 9
-MODE_CST = 10
+from hil.can.cia import (  # noqa: E402
+    CW_ENABLE_OPERATION,
+    CW_ENABLE_VOLTAGE,
+    CW_FAULT_RESET,
+    CW_QUICK_STOP,
+    CW_SWITCH_ON,
+    MODE_CST,
+    SW_DRIVE_FOLLOWS_COMMAND,
+    SW_INTERNAL_LIMIT_ACTIVE,
+    SW_REMOTE,
+    SW_TARGET_REACHED,
+    SW_VOLTAGE_ENABLED,
+    SW_WARNING,
+)
 
 
 class State(enum.Enum):
@@ -210,7 +178,8 @@ class Cia402Drive:
     """One axis's CiA 402 device control, as the drive sees it.
 
     ``on_controlword(cw)`` applies an RPDO's controlword and returns the transition number
-    taken (the last one, for "switch on + enable operation": 4), or ``None``. Automatic
+    taken (the last one, for "switch on + enable operation": 4), or ``None``; ``command(c)``
+    applies a command without a controlword (the drive's own reaction). Automatic
     transitions of the drive itself are ``initialise()`` (1), ``fault(code)`` (13),
     ``complete_fault_reaction()`` (14) and ``complete_quick_stop()`` (12).
     ``history`` lists every transition number taken, starting with 0 (power on).
@@ -263,6 +232,12 @@ class Cia402Drive:
         command = decode_command(controlword, previous)
         if command is None:
             return None
+        return self.command(command)
+
+    def command(self, command: Command) -> int | None:
+        """Apply a device-control command, from a controlword or from the drive itself (its
+        reaction to a communication error, 0x6007: Disable voltage or Quick stop); return the
+        transition number taken, or None."""
         if command is Command.ENABLE_OPERATION and self.state is State.QUICK_STOP_ACTIVE:
             if 5 <= self.quick_stop_option_code <= 8:
                 return self._go(16, State.OPERATION_ENABLED)

@@ -12,6 +12,8 @@ import ctypes
 import shutil
 from pathlib import Path
 
+from hil.errors import FMUError
+
 __all__ = ["FMUError", "GantryFMU", "REQUIRED_INPUTS", "REQUIRED_OUTPUTS", "OPTIONAL_OUTPUTS"]
 
 REQUIRED_INPUTS = ("u_x", "u_y", "d_x", "d_y")
@@ -22,8 +24,40 @@ _REAL_TYPES = {"Real", "Float64"}
 _INT_TYPES = {"Integer", "Int32"}
 
 
-class FMUError(Exception):
-    """A problem with a plant FMU; the message names the file and the variable."""
+# The C functions the runner calls, with their FMI prototypes (fmi2Functions.h, fmi3Functions.h),
+# bound here from the FMU's shared library (FMPy's public `dll`) rather than from FMPy's own
+# private table of wrapped functions.
+_P, _U32P, _I = ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint32), ctypes.c_int
+_D, _DP, _SZ, _B = ctypes.c_double, ctypes.POINTER(ctypes.c_double), ctypes.c_size_t, ctypes.c_bool
+_PROTOTYPES = {
+    "fmi2SetupExperiment": (_P, _I, _D, _D, _I, _D),
+    "fmi2EnterInitializationMode": (_P,),
+    "fmi2ExitInitializationMode": (_P,),
+    "fmi2SetReal": (_P, _U32P, _SZ, _DP),
+    "fmi2GetReal": (_P, _U32P, _SZ, _DP),
+    "fmi2GetInteger": (_P, _U32P, _SZ, ctypes.POINTER(ctypes.c_int32)),
+    "fmi2SetInteger": (_P, _U32P, _SZ, ctypes.POINTER(ctypes.c_int32)),
+    "fmi2SetBoolean": (_P, _U32P, _SZ, ctypes.POINTER(ctypes.c_int32)),
+    "fmi2DoStep": (_P, _D, _D, _I),
+    "fmi3EnterInitializationMode": (_P, _B, _D, _D, _B, _D),
+    "fmi3ExitInitializationMode": (_P,),
+    "fmi3SetFloat64": (_P, _U32P, _SZ, _DP, _SZ),
+    "fmi3GetFloat64": (_P, _U32P, _SZ, _DP, _SZ),
+    "fmi3GetInt32": (_P, _U32P, _SZ, ctypes.POINTER(ctypes.c_int32), _SZ),
+    "fmi3SetInt32": (_P, _U32P, _SZ, ctypes.POINTER(ctypes.c_int32), _SZ),
+    "fmi3SetBoolean": (_P, _U32P, _SZ, ctypes.POINTER(ctypes.c_bool), _SZ),
+    "fmi3DoStep": (_P, _D, _D, _B, ctypes.POINTER(_B), ctypes.POINTER(_B), ctypes.POINTER(_B), _DP),
+}
+
+
+def _bind(dll, prefix: str) -> dict:
+    """Our own ctypes function objects for the FMI functions of `prefix` in the FMU's library."""
+    out = {}
+    for name, argtypes in _PROTOTYPES.items():
+        if name.startswith(prefix):
+            address = ctypes.cast(getattr(dll, name), ctypes.c_void_p).value
+            out[name] = ctypes.CFUNCTYPE(ctypes.c_int, *argtypes)(address)
+    return out
 
 
 def _closed(*_args):
@@ -132,9 +166,13 @@ class GantryFMU:
 
     def _instantiate2(self, md, instance_name):
         from fmpy import calloc, free
-        from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE,
-                               fmi2CallbackFreeMemoryTYPE, fmi2CallbackFunctions,
-                               fmi2CallbackLoggerTYPE)
+        from fmpy.fmi2 import (
+            FMU2Slave,
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
         from fmpy.logging import addLoggerProxy
 
         fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzipdir,
@@ -151,7 +189,7 @@ class GantryFMU:
             fmu.instantiate(callbacks=cb)
         except Exception as e:  # noqa: BLE001
             raise FMUError(f"{self.path}: fmi2Instantiate failed: {self._log_text()}") from e
-        self._fn = fmu._functions
+        self._fn = _bind(fmu.dll, "fmi2")
         self._c = ctypes.c_void_p(fmu.component)
         self._check("fmi2SetupExperiment",
                     self._fn["fmi2SetupExperiment"](self._c, 0, 0.0, self.time, 0, 0.0))
@@ -168,7 +206,7 @@ class GantryFMU:
         except Exception as e:  # noqa: BLE001
             raise FMUError(f"{self.path}: fmi3InstantiateCoSimulation failed: "
                            f"{self._log_text()}") from e
-        self._fn = fmu._functions
+        self._fn = _bind(fmu.dll, "fmi3")
         self._c = ctypes.c_void_p(fmu.component)
 
     def _bind_hot_path(self, variables, has_force):

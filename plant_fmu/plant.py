@@ -1,11 +1,20 @@
 """The plant process: CiA 402 drive nodes around the gantry FMU, on one python-can bus.
 
-On each SYNC, every operational node
-1. latches position actual (0x6064): the encoder at the SYNC instant, as a drive samples it;
-2. sends its TPDO (statusword + position actual) at once, so the controller computes while
-3. the FMU advances one period with the target torque received during the previous cycle.
+On each SYNC, while any node is operational,
+1. the FMU advances over the interval that just ended with the torque in force;
+2. every operational node latches position actual (0x6064): the encoder at the SYNC instant, as
+   a drive samples it, and sends its TPDO (statusword + position actual) at once, so the
+   controller computes while
+3. the torque received during the previous cycle goes into force for the next interval.
 That is one period of transport delay, as on real drives, and exactly what `hil reference` models.
 An RPDO that has not arrived by the next SYNC is a deadline miss: the previous torque is kept.
+The nodes are independent, as drives on one bus are: each answers in its own NMT and CiA 402
+state, and an axis that is not Operation Enabled gets no torque while the FMU goes on.
+
+The drives' communication monitors (drive.py: RPDO deadline, SYNC timeout, synchronous window,
+heartbeat consumer) run on the drive's clock: the frames' receive time stamps in realtime, the
+virtual time k Ts of the SYNCs in lockstep (where a frame comes at the time of the last SYNC, and
+a SYNC lost shows in the counter).
 
 Lockstep mode advances the FMU by the nominal period; realtime mode by the time between the
 SYNCs' receive timestamps, so timing jitter acts on the physics as it would on a machine.
@@ -15,22 +24,34 @@ from __future__ import annotations
 import logging
 import struct
 import time
+from pathlib import Path
 
+import can
 import numpy as np
 
-from hil import canopen_schedule as cs
-from hil.bus import BusConfig, open_bus, recv_spin
-from hil.config import RunConfig
-from hil.record import PLANT_DTYPE
-from hil.role import Telemetry, helpers_off_loop_cpu
+from hil.can import cia
+from hil.can import schedule as cs
+from hil.can.bus import open_bus, recv_spin
+from hil.can.faults import wrap
+from hil.config import ENCODER_RESOLUTION_M, BusConfig, RunConfig
+from hil.drives import FMU_FORCE_CONSTANT
+from hil.faults import Detections, Fault
+from hil.record import PLANT_DTYPE, PlantRow, RecordWriter
+from hil.rt.setup import helpers_off_loop_cpu
+from hil.telemetry.publisher import RoleTelemetry
 
-from .drive import (BOOTUP, EMCY_HEARTBEAT, EMCY_PDO_LENGTH, NMT_START, OPERATIONAL,
-                    STOPPED, DriveNode)
+from .build import resolve_fmu
+from .cia402 import State
+from .drive import CommError, DriveNode
+from .faults import PlantFaults
+from .fmu import GantryFMU
 
 log = logging.getLogger("hil.plant")
 
 SYNC_LEAD_S = 30e-6   # realtime: start polling this long before a SYNC is due
 SYNC_LATE_S = 50e-6  # and poll until this long after, then block
+MAX_SYNC_GAP_US = 1_000_000
+IDLE_S = 0.05  # the longest the loop blocks without a frame  # a longer gap between two SYNCs is a step of the wall clock
 
 
 class Plant:
@@ -39,35 +60,58 @@ class Plant:
         self.exit_on_stop = exit_on_stop
         self.fmu_path = None
         self.profile = cs.make_profile(cfg.profile, cfg.node_ids)
+        self.sim_drives = cfg.sim_drive_description()  # what these drives are (hil.drives)
+        axes = self.sim_drives.axes
         if cfg.profile == "fd":
-            self.nodes = [DriveNode(self.profile.node_ids[0], (0, 1))]
+            self.nodes = [DriveNode(self.profile.node_ids[0], (0, 1), axes)]
         else:
-            self.nodes = [DriveNode(n, (a,)) for a, n in enumerate(self.profile.node_ids)]
+            self.nodes = [DriveNode(n, (a,), (axes[a],)) for a, n in enumerate(self.profile.node_ids)]
         self.by_id = {n.node_id: n for n in self.nodes}
+        self._tpdo_node = {cia.tpdo1_id(n.node_id): n for n in self.nodes}
         self.axis_node = {}  # gantry axis -> (node, local axis)
         for node in self.nodes:
             for local, axis in enumerate(node.axes):
                 self.axis_node[axis] = (node, local)
-        self.sdo_rx = {cs.sdo_rx_id(n.node_id): n for n in self.nodes}
+        self.sdo_rx = {cia.sdo_rx_id(n.node_id): n for n in self.nodes}
         self.rpdo_ids = set(self.profile.rpdo_cob_ids)
-        self._cyclic_ids = self.rpdo_ids | {cs.SYNC}
+        self._cyclic_ids = self.rpdo_ids | {cia.SYNC}
         # what the plant itself sends: a transport that loops frames back (udp_multicast) returns them
         self.own_ids = set(self.profile.tpdo_cob_ids) | {
-            f(n.node_id) for n in self.nodes for f in (cs.sdo_tx_id, cs.emcy_id, cs.heartbeat_id)}
+            f(n.node_id) for n in self.nodes for f in (cia.sdo_tx_id, cia.emcy_id, cia.heartbeat_id)}
         self.spin_s = cfg.poll_us * 1e-6
         self._bus = bus
         self._fmu = fmu
         self.stop_requested = False
         self.counts = {"late_rpdo": 0, "bad_length": 0, "unknown_cob_id": 0, "sdo_aborts": 0, "syncs_ignored": 0,
-                       "syncs_missed": 0}
+                       "syncs_missed": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
+                       "sync_timeout": 0}
         self.unknown_ids: set[int] = set()
-        self.rows = np.zeros(max(cfg.cycles, 1) + 16, PLANT_DTYPE)
+        self.rows = RecordWriter(Path(cfg.out) / "plant.rec" if cfg.out else None, PLANT_DTYPE)
         self.k = 0  # cycle index the next SYNC opens
         self.n = 0  # rows recorded
-        self.t = 0.0
-        self._rpdo_fresh = False
+        self._period_us = int(round(cfg.period * 1e6))
+        self._realtime = cfg.mode == "realtime"
+        self._sync_us = 0  # the drive's clock at the last SYNC [µs]: lockstep's frames come then
+        self._watch = False  # a node has a deadline or a SYNC timeout set: check the clock
+        self._t0_us: int | None = None  # realtime: the drive clock's µs at the first SYNC
+        self._latch_us = 0
+        self._stepped_from: int | None = None
+        self._inputs = (0.0, 0.0, 0.0, 0.0)
+        self.bus_faults = None
+        self.detections = Detections("plant", on_event=lambda **r: self._event("detected", **r))
+        self.disabled_at: dict | None = None  # the first cycle an enabled axis left OPERATION ENABLED
+        self._enabled = False
+        self._rpdo_seen: dict[int, bytes] = {}
         self._last_sync_ts: float | None = None
-        self._resolution = cfg.plant_parameter_values().get("encoder_resolution", 0.5e-6)
+        params = cfg.plant_parameter_values()
+        self._resolution = params.get("encoder_resolution", ENCODER_RESOLUTION_M)
+        # the power stage: the torque demand [‰] (0x6071 + 0x60B2, limited by 0x6072) -> force at
+        # the motor's true rated force -> the FMU's volts (as hil.drives.drive_to_fmu_volts)
+        fc = params.get("force_constant", FMU_FORCE_CONSTANT)
+        self._volts_per_code = [a.rated_force_N / 1000.0 / fc for a in axes]
+        self.fault_list = [Fault.from_dict(f) for f in cfg.faults]
+        self.faults = PlantFaults(self.fault_list, cfg.period, on_event=self._event,
+                                  axes=self.sim_drives.axes)
         self._outputs = None
         self._heartbeat_due = 0.0
         self._consumer_seen: dict[int, float] = {}
@@ -79,24 +123,22 @@ class Plant:
     # -- set-up --------------------------------------------------------------------------------
     def open(self) -> None:
         if self._fmu is None:
-            from hil.reference import resolve_fmu
-
-            from .fmu import GantryFMU
-
             self.fmu_path = resolve_fmu(self.cfg)
             self._fmu = GantryFMU(self.fmu_path, parameters=self.cfg.plant_parameter_values())
         if self._bus is None:
             # No kernel filters: a drive on a real bus sees every frame, and one it does not know
             # is logged, not silently dropped (its own transmissions never come back to it).
-            self._bus = open_bus(BusConfig(**self.cfg.bus))
+            self._bus = open_bus(BusConfig(**self.cfg.bus), node_ids=self.profile.node_ids)
+        self._bus, self.bus_faults = wrap(self._bus, self.fault_list, self.cfg.period,
+                                          self.cfg.mode == "lockstep", on_event=self._event)
         self._outputs = self._fmu.read()
         self._latch()
         if self.telemetry is None:
             helpers_off_loop_cpu(self.cfg, self.cfg.plant_cpu)
-            self.telemetry = Telemetry(self.cfg, "plant")
+            self.telemetry = RoleTelemetry(self.cfg, "plant")
             self.publish = self.telemetry.push
         for node in self.nodes:
-            self._send(cs.heartbeat_id(node.node_id), bytes([BOOTUP]))
+            self._send(cia.heartbeat_id(node.node_id), bytes([cia.BOOTUP]))
 
     def close(self) -> None:
         if self.telemetry is not None:
@@ -113,12 +155,16 @@ class Plant:
         """Handle frames until NMT stop after operation (if so configured), a stop request or timeout."""
         end = None if timeout is None else time.monotonic() + timeout
         bus = self._bus
-        if self.cfg.bus.get("interface") == "virtual":
+        in_process = BusConfig(**self.cfg.bus).in_process
+        if in_process:
             self.spin_s = 0.0  # threads of one process: polling only fights for the GIL
         spin = 0.0
-        anticipate = self.cfg.mode == "realtime" and self.cfg.bus.get("interface") != "virtual"
+        anticipate = self.cfg.mode == "realtime" and not in_process
         period = self.cfg.period
         while not self.stop_requested:
+            # while a drive watches the master's heartbeat, or its RPDO deadline or SYNC timeout
+            # runs, wake at least once a period: a loss is seen within its time plus one period
+            idle = min(IDLE_S, period) if self._consumer_seen or self._watch else IDLE_S
             if anticipate and self._last_sync_ts is not None:
                 # Realtime: sleep until just before the next SYNC is due, then poll for it. That
                 # saves a wake-up (35-50 µs here) in the cycle's critical path, and costs only the
@@ -129,26 +175,34 @@ class Plant:
                 if now < due - SYNC_LEAD_S:
                     msg = bus.recv(due - SYNC_LEAD_S - now)
                 else:
-                    msg = recv_spin(bus, 0.05, max(0.0, due + SYNC_LATE_S - now))
+                    msg = recv_spin(bus, idle, max(0.0, due + SYNC_LATE_S - now))
             else:
-                msg = recv_spin(bus, 0.05, spin)
+                msg = recv_spin(bus, idle, spin)
                 # poll for the next frame of the cycle once the cycle is running; sleep otherwise
                 spin = self.spin_s if msg is not None and msg.arbitration_id in self._cyclic_ids else 0.0
             if msg is not None:
                 self.on_frame(msg.arbitration_id, msg.data, msg.timestamp)
+            elif self._watch and self._realtime:  # nothing came: the deadlines run on
+                self.check_timers(int(time.time() * 1e6))
             now = time.monotonic()
             if now >= self._heartbeat_due:
                 self._heartbeats(now)
+            if self._consumer_seen:
+                self._check_consumers(now)
             if end is not None and now > end:
                 raise TimeoutError(f"plant: no end of run within {timeout} s")
-            if self.exit_on_stop and self.was_operational and all(n.nmt_state == STOPPED for n in self.nodes):
+            if self.exit_on_stop and self.was_operational and all(n.nmt_state == cia.STOPPED for n in self.nodes):
                 break
 
     def on_frame(self, cob_id: int, data, timestamp: float) -> None:
-        if cob_id == cs.SYNC:
+        if self._watch and self._realtime:
+            # the time the frame came, before what it brings: a SYNC later than its timeout is
+            # one lost, even when the loop reads it at once
+            self.check_timers(int(timestamp * 1e6))
+        if cob_id == cia.SYNC:
             self.on_sync(timestamp, data[0] if len(data) == 1 else None)
         elif cob_id in self.rpdo_ids:
-            self.on_rpdo(cob_id, data)
+            self.on_rpdo(cob_id, data, timestamp)
         elif cob_id in self.sdo_rx:
             node = self.sdo_rx[cob_id]
             before = len(node.sdo.aborts)
@@ -158,15 +212,17 @@ class Plant:
                 index, sub, code = node.sdo.aborts[-1]
                 log.warning("node %d: SDO abort 0x%08X for 0x%04X sub %d", node.node_id, code, index, sub)
             if reply is not None:
-                self._send(cs.sdo_tx_id(node.node_id), reply)
-        elif cob_id == cs.NMT:
+                self._send(cia.sdo_tx_id(node.node_id), reply)
+            self._arm()
+        elif cob_id == cia.NMT:
             self.on_nmt(data)
         elif cob_id in self.own_ids:
             return
-        elif cs.HEARTBEAT_BASE < cob_id < cs.HEARTBEAT_BASE + 0x80:
-            self._consumer_seen[cob_id - cs.HEARTBEAT_BASE] = time.monotonic()
+        elif cia.HEARTBEAT_BASE < cob_id < cia.HEARTBEAT_BASE + 0x80:
+            self._consumer_seen[cob_id - cia.HEARTBEAT_BASE] = time.monotonic()
         else:
             self.counts["unknown_cob_id"] += 1
+            self.detections.saw("unexpected_frames", self.k, cob_id=cob_id)
             if cob_id not in self.unknown_ids:
                 self.unknown_ids.add(cob_id)
                 log.warning("plant: ignoring frame with unknown COB-ID 0x%03X", cob_id)
@@ -180,124 +236,275 @@ class Plant:
         for node in self.nodes:
             if target in (0, node.node_id):
                 if node.on_nmt(command):
-                    self._send(cs.heartbeat_id(node.node_id), bytes([BOOTUP]))
-                if command == NMT_START and node.nmt_state == OPERATIONAL:
+                    self._send(cia.heartbeat_id(node.node_id), bytes([cia.BOOTUP]))
+                if command == cia.NMT_START and node.nmt_state == cia.OPERATIONAL:
                     self.was_operational = True
                     self._consumer_seen.clear()
-                elif command == NMT_START:
-                    self._emcy(node, 0x8200)
+                    # the TPDO carries what the master mapped (with or without the SYNC stamps)
+                    self.profile = cs.make_profile(self.cfg.profile, self.cfg.node_ids, stamped=node.stamped)
+                elif command == cia.NMT_START:
+                    self._emcy(node, cia.EMCY_PROTOCOL)
+        self._arm()
+        self._note_enabled()
 
-    def on_rpdo(self, cob_id: int, data) -> None:
+    def _arm(self) -> None:
+        self._watch = any(n.nmt_state == cia.OPERATIONAL and (n.deadline_us or (n.sync_timeout_factor and n.cycle_period_us))
+                          for n in self.nodes)
+
+    def check_timers(self, now_us: int) -> None:
+        """Each node's RPDO deadline and SYNC timeout at `now_us` on the drive's clock."""
+        for node in self.nodes:
+            for err in node.expired(now_us):
+                self.counts[err.what] += 1
+                self.detections.saw(err.what, self.k, node=node.node_id, for_us=err.info_us)
+                self.comm_error(node, err)
+
+    def on_rpdo(self, cob_id: int, data, timestamp: float | None = None) -> None:
+        """An RPDO, received at `timestamp` (realtime; None: at the last SYNC)."""
         try:
             axis, controlword, torque = self.profile.decode_rpdo(cob_id, data)
         except cs.FrameError as exc:
             self.counts["bad_length"] += 1
             log.warning("plant: %s", exc)
-            node = self.by_id.get(cob_id - cs.RPDO1_BASE) or self.nodes[0]
-            self._emcy(node, EMCY_PDO_LENGTH)
+            node = self.by_id.get(cob_id - cia.RPDO1_BASE) or self.nodes[0]
+            self._emcy(node, cia.EMCY_PDO_LENGTH)
             return
+        if self._rpdo_seen.get(cob_id) == data:  # the same frame twice in one cycle
+            self.detections.saw("rpdo_duplicate", self.k, cob_id=cob_id)
+        self._rpdo_seen[cob_id] = bytes(data)
+        node = self.nodes[0] if axis is None else self.axis_node[axis][0]
+        if node.nmt_state != cia.OPERATIONAL:
+            return
+        now_us = int(timestamp * 1e6) if self._realtime and timestamp is not None else self._sync_us
+        outside = node.rpdo_window(now_us)
+        if outside is not None:  # not processed: the torque of the last one stays in force
+            self.counts["rpdo_outside_window"] += 1
+            if outside.reason:
+                self.detections.saw(outside.what, self.k, node=node.node_id, after_sync_us=outside.info_us)
+                log.warning("node %d: %s", node.node_id, outside.reason)
+                self._emcy(node, outside.code, outside.info_us)
+            return
+        self.detections.cleared("rpdo_outside_window")
         if axis is None:  # one frame for both axes
-            node = self.nodes[0]
-            if node.nmt_state == OPERATIONAL:
-                node.on_rpdo(controlword, torque)
+            node.on_rpdo(controlword, torque)
         else:
-            node, _ = self.axis_node[axis]
-            if node.nmt_state == OPERATIONAL:
-                node.on_rpdo((controlword,), (torque,))
-        self._rpdo_fresh = True
+            node.on_rpdo((controlword,), (torque,))
+        if self._enabled:
+            self._note_enabled()
 
     def on_sync(self, timestamp: float, counter: int | None = None) -> None:
-        if not all(n.nmt_state == OPERATIONAL for n in self.nodes):
+        """SYNC k: integrate the interval that just ended with the torque in force, latch the
+        position at this SYNC and send it, then apply the torque received since the last SYNC.
+
+        The SYNC's time on the drive's clock, in whole µs (0x1013's unit), is the latch time:
+        lockstep takes k Ts (virtual time), realtime the SYNC's receive timestamp (kernel
+        SO_TIMESTAMPNS on socketcan and hostbus). The FMU integrates exactly to it, so the
+        position sent is the position at the time the TPDO says."""
+        t_read = time.time()
+        live = [n for n in self.nodes if n.nmt_state == cia.OPERATIONAL]
+        if not live:
             self.counts["syncs_ignored"] += 1
             return
         k = self.k
-        if counter is not None and self.nodes[0].values.get((0x1019, 0), 0) > 1:
+        if counter is not None and live[0].values.get((cia.SYNC_COUNTER_OVERFLOW_VALUE, 0), 0) > 1:
             missed = cs.syncs_missed(k, counter)
+            if missed == cs.SYNC_COUNTER_OVERFLOW - 1 and k > 0:  # the last SYNC again (a duplicate)
+                self.counts["syncs_repeated"] += 1
+                self.detections.saw("sync_repeated", k, episode=False)
+                return
             if missed:  # the counter says which cycle this SYNC opens
                 self.counts["syncs_missed"] += missed
+                self.detections.saw("sync_missed", k, episode=False, missed=missed)
                 k += missed
-        # 1-2: latch and send what the drives measured at this SYNC
-        for cob_id, data in self.profile.encode_tpdo(self._statuswords(), self._enc[0], self._enc[1]):
-            self._send(cob_id, data)
-        # 3: apply the torque of the previous cycle and advance the physics
-        late = k > 0 and not self._rpdo_fresh
-        if late:
-            self.counts["late_rpdo"] += 1
-            if self.publish is not None and self._late_events < 100:  # the rest are in the samples
-                self._late_events += 1
-                self.telemetry.event("late", frame="RPDO", cycle=k)
-        self._rpdo_fresh = False
         period = self.cfg.period
         # the SYNC period seen here, from receive timestamps (kernel SO_TIMESTAMPNS on socketcan)
         sync_period = timestamp - self._last_sync_ts if self._last_sync_ts is not None else 0.0
         self._last_sync_ts = timestamp
-        dt = period
-        if self.cfg.mode == "realtime" and 0.0 < sync_period < 100 * period:  # else a clock step: keep the physics sane
-            dt = sync_period
-        tx, ty = self._applied_torque(0), self._applied_torque(1)
-        d_x, d_y = self.cfg.experiment_set.disturbance(self.t)
-        enc_x, enc_y, x, y, vx, vy, fx, fy = self._outputs
+        if self.cfg.mode == "realtime":
+            t_us = int(round(timestamp * 1e6))
+            if self._t0_us is None:
+                self._t0_us = t_us
+            latch_us = t_us - self._t0_us
+            if self._stepped_from is not None and not 0 < latch_us - self._latch_us < MAX_SYNC_GAP_US:
+                # the wall clock stepped: this SYNC counts as one nominal period after the last
+                latch_us = self._latch_us + self._period_us
+                self._t0_us = t_us - latch_us
+            dt = (latch_us - self._latch_us) * 1e-6
+        else:
+            latch_us = k * self._period_us
+            dt = period  # lockstep: virtual time, the reference's step exactly
+        self._sync_us = now_us = int(timestamp * 1e6) if self._realtime else latch_us
+        if self._watch and not self._realtime:  # lockstep: the deadlines at this SYNC's time
+            self.check_timers(now_us)
+        for node in self.nodes:
+            node.saw_sync(now_us)
+        if self.faults:
+            self.faults.at_sync(self, k)
         fmu = self._fmu
-        fmu.set_inputs(cs.torque_to_volts(tx), cs.torque_to_volts(ty), d_x, d_y)
-        fmu.do_step(dt)
+        if self._stepped_from is not None:  # 1: the interval since the last SYNC
+            fmu.set_inputs(*self._inputs)
+            fmu.do_step(dt)
+            self._outputs = fmu.read()
+        self._stepped_from = latch_us
+        self._latch_us = latch_us
+        enc_x, enc_y, x, y, vx, vy, fx, fy = self._outputs
+        self._latch(k, latch_us)  # 2: what the drives measured at this SYNC, sent at once
+        tpdo_node = self._tpdo_node
+        for cob_id, data in self.profile.encode_tpdo(self._statuswords(), *self._enc, cs.sync_counter(k), latch_us):
+            if tpdo_node[cob_id].nmt_state == cia.OPERATIONAL:
+                self._send(cob_id, data)
+        t_sent = time.time()
+        late = False  # 3: the torque received since the last SYNC
+        for node in live:
+            if node.cycles and not node.rpdo_fresh:
+                late = True
+            node.rpdo_fresh = False
+            node.cycles += 1
+        if late:
+            self.counts["late_rpdo"] += 1
+            self.detections.saw("rpdo_missing", k)
+            if self.publish is not None and self._late_events < 100:  # the rest are in the samples
+                self._late_events += 1
+                self.telemetry.event("late", frame="RPDO", cycle=k)
+        else:
+            self.detections.cleared("rpdo_missing")
+        self._rpdo_seen.clear()
+        tx, ty = self._applied_torque(0), self._applied_torque(1)
+        d_x, d_y = self.cfg.experiment_set.disturbance(k, period)
+        if self.faults:
+            tx, ty = self.faults.torque(k, 0, tx), self.faults.torque(k, 1, ty)
+            d_x, d_y = self.faults.disturbance(k, d_x, d_y)
+        self._inputs = (tx * self._volts_per_code[0], ty * self._volts_per_code[1], d_x, d_y)
+        for node in self.nodes:
+            node.complete_quick_stop()
+        self._note_enabled(k)
         n = self.n
-        if n >= self.rows.size:
-            self.rows = np.concatenate([self.rows, np.zeros(self.rows.size, PLANT_DTYPE)])
-        row = (k, self.t, enc_x, enc_y, x, y, vx, vy, fx, fy, d_x, d_y, tx, ty, sync_period, late)
-        self.rows[n] = row
+        row = PlantRow(k=k, t=latch_us * 1e-6, enc_x=enc_x, enc_y=enc_y, x=x, y=y, vx=vx, vy=vy, force_x=fx,
+                       force_y=fy, d_x=d_x, d_y=d_y, torque_x=tx, torque_y=ty, sync_period_s=sync_period,
+                       sync_read_ns=int((t_read - timestamp) * 1e9), sync_to_tpdo_ns=int((t_sent - timestamp) * 1e9),
+                       rpdo_late=late)
+        self.rows.append(row)
         self.n = n + 1
         if self.publish is not None:
             self.publish(row)
-        self.t += dt
         self.k = k + 1
-        self._outputs = fmu.read()
-        self._latch()
 
     # -- helpers -------------------------------------------------------------------------------
-    def _latch(self) -> None:
+    def _latch(self, k: int = 0, latch_us: int = 0) -> None:
         enc_x, enc_y, x, y, vx, vy = self._outputs[:6]
-        self._enc = (enc_x, enc_y)
-        res = self._resolution
+        enc, res = (enc_x, enc_y), self._resolution
+        if self.faults:
+            enc = (self.faults.encoder(0, enc_x), self.faults.encoder(1, enc_y))
+        self._enc = enc
         for axis, (node, local) in self.axis_node.items():
-            node.position[local] = self._enc[axis]
+            node.position[local] = enc[axis]
             node.velocity[local] = int(round((vx, vy)[axis] / res))
+        for node in self.nodes:
+            node.stamp_us, node.sync_counter = latch_us, cs.sync_counter(k)
 
     def _statuswords(self):
         words = [self.axis_node[a][0].statuswords()[self.axis_node[a][1]] for a in (0, 1)]
         return tuple(words)
+
+    # -- what faults act on ------------------------------------------------------------------
+    def latched_counts(self) -> tuple[int, int]:
+        return self._enc
+
+    def fmu_parameter(self, name: str) -> float:
+        return self._fmu.get_real(name)
+
+    def set_fmu_parameter(self, name: str, value: float) -> None:
+        self._fmu.set_parameter(name, value)
+
+    def drive_fault(self, node: DriveNode, code: int, reason: str) -> None:
+        """A fault in the drive: FAULT in its statusword (torque off) and its EMCY."""
+        node.fault(code)
+        self._emcy(node, code)
+        log.error("node %d: %s: fault 0x%04X", node.node_id, reason, code)
+        self._event("fault", node=node.node_id, code=code, reason=reason, cycle=self.k)
+        self._note_enabled()
+
+    def drive_reset(self, node: DriveNode) -> None:
+        """The drive resets (a brown-out, a watchdog): its boot-up message, pre-operational."""
+        node.on_nmt(cia.NMT_RESET_NODE)
+        node.reset_device_control()
+        self._send(cia.heartbeat_id(node.node_id), bytes([cia.BOOTUP]))
+        self._event("drive_reset", node=node.node_id, cycle=self.k)
+        self._arm()
+        self._note_enabled()
+
+    def _note_enabled(self, k: int | None = None) -> None:
+        """Track whether every axis is in OPERATION ENABLED; note the first cycle one left it."""
+        enabled = all(d.state is State.OPERATION_ENABLED for n in self.nodes for d in n.cia402)
+        if self._enabled and not enabled and self.disabled_at is None:
+            self.disabled_at = {"cycle": self.k if k is None else k, "t_wall": time.time(),
+                                "states": self.drive_states()}
+        self._enabled = enabled
+
+    def done_report(self) -> dict:
+        """What the plant tells `hil run` at the end: counts, what it injected and detected, how
+        its drives ended."""
+        return {"cycles": self.k, "counts": self.counts, "detections": self.detections.to_list(),
+                "disabled_at": self.disabled_at, "injected": self.faults.injected,
+                "drive_states": self.drive_states(),
+                "bus_faults": self.bus_faults.stats() if self.bus_faults else [],
+                "bus_errors": self.bus_faults.bus_errors if self.bus_faults else 0}
+
+    def drive_states(self) -> list[str]:
+        """The CiA 402 state of every axis, e.g. at the end of a run."""
+        return [d.state.name for n in self.nodes for d in n.cia402]
+
+    def _event(self, kind: str, **fields) -> None:
+        if self.telemetry is not None:
+            self.telemetry.event(kind, **fields)
 
     def _applied_torque(self, axis: int) -> int:
         node, local = self.axis_node[axis]
         return node.applied_torque(local)
 
     def _send(self, cob_id: int, data: bytes) -> None:
-        import can
 
         self._bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False,
                                    is_fd=len(data) > 8, bitrate_switch=len(data) > 8))
 
-    def _emcy(self, node: DriveNode, code: int) -> None:
-        self._send(cs.emcy_id(node.node_id), struct.pack("<HB5x", code, node.values.get((0x1001, 0), 0)))
+    def comm_error(self, node: DriveNode, err: CommError) -> None:
+        """A communication error in the drive: its EMCY (always) and each axis's reaction by its
+        abort connection option code 0x6007."""
+        reactions = node.react(err.code)
+        self._emcy(node, err.code, err.info_us)
+        reason = f"{err.reason}; 0x6007: {', '.join(reactions)}"
+        log.error("node %d: %s: EMCY 0x%04X", node.node_id, reason, err.code)
+        self._event("fault", node=node.node_id, code=err.code, reason=reason, cycle=self.k)
+        self._note_enabled()
+
+    def _emcy(self, node: DriveNode, code: int, info: int = 0) -> None:
+        """EMCY: code, error register 0x1001, then (as CANopenNode) a byte 0 and a U32 of what the
+        drive measured (here µs)."""
+        self._send(cia.emcy_id(node.node_id), struct.pack("<HBxI", code, node.values.get((cia.ERROR_REGISTER, 0), 0),
+                                                          min(max(int(info), 0), 0xFFFFFFFF)))
 
     def _heartbeats(self, now: float) -> None:
         period = min((n.heartbeat_period_s for n in self.nodes if n.heartbeat_period_s > 0), default=0.0)
         self._heartbeat_due = now + (period or 0.1)
         for node in self.nodes:
             if node.heartbeat_period_s > 0:
-                self._send(cs.heartbeat_id(node.node_id), bytes([node.nmt_state]))
+                self._send(cia.heartbeat_id(node.node_id), bytes([node.nmt_state]))
+
+    def _check_consumers(self, now: float) -> None:
+        """Each pass of the loop (at least once a period in a run): a drive whose consumer time
+        (0x1016) passed since the master's last heartbeat sends its EMCY and reacts by 0x6007."""
+        for node in self.nodes:
             consumer = node.consumer_heartbeat()
-            if consumer and node.nmt_state == OPERATIONAL:
+            if consumer and node.nmt_state == cia.OPERATIONAL:
                 producer, timeout = consumer
                 seen = self._consumer_seen.get(producer)
                 if seen is not None and now - seen > timeout:
-                    log.error("node %d: heartbeat of node %d lost for %.0f ms: fault", node.node_id,
-                              producer, 1000 * (now - seen))
-                    node.fault(EMCY_HEARTBEAT)
-                    self._emcy(node, EMCY_HEARTBEAT)
-                    if self.telemetry is not None:
-                        self.telemetry.event("fault", node=node.node_id, code=EMCY_HEARTBEAT,
-                                             reason=f"heartbeat of node {producer} lost")
+                    self.detections.saw("heartbeat_lost", self.k, node=node.node_id, producer=producer,
+                                        lost_for_s=now - seen, consumer_time_s=timeout)
+                    self.comm_error(node, CommError(cia.EMCY_HEARTBEAT, "heartbeat_lost", int((now - seen) * 1e6),
+                                                    f"heartbeat of node {producer} lost for "
+                                                    f"{1000 * (now - seen):.0f} ms"))
                     self._consumer_seen.pop(producer, None)
 
     def record(self) -> np.ndarray:
-        return self.rows[: self.n]
+        return self.rows.rows()

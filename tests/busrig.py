@@ -5,17 +5,22 @@ import threading
 import uuid
 
 from controller_rt.controller import ControllerRole
-from hil.bus import BusConfig, open_bus
-from hil.config import RunConfig
+from hil.can.bus import open_bus
+from hil.can.faults import FaultyBus
+from hil.config import BusConfig, RunConfig
 from hil.record import merge_roles
 from plant_fmu.plant import Plant
 
 
 class Rig:
-    def __init__(self, cfg: RunConfig, listen: bool = False):
+    """`plant_faults` / `controller_faults`: (on_send, on_recv) hooks of a hil.can.faults.FaultyBus
+    between that role and the bus."""
+
+    def __init__(self, cfg: RunConfig, listen: bool = False, plant_faults=None, controller_faults=None):
         cfg.bus = BusConfig(interface="virtual", channel=f"rig-{uuid.uuid4().hex[:8]}").to_dict()
         self.cfg = cfg.validate()
-        self.plant = Plant(cfg, bus=open_bus(BusConfig(**cfg.bus)))
+        self.controller_faults = controller_faults
+        self.plant = Plant(cfg, bus=self._bus(plant_faults))
         self.listener = open_bus(BusConfig(**cfg.bus)) if listen else None
         self.role = None
         self.thread = None
@@ -26,9 +31,12 @@ class Rig:
         self.thread.start()
         return self
 
+    def _bus(self, faults):
+        bus = open_bus(BusConfig(**self.cfg.bus))
+        return FaultyBus(bus, *faults) if faults else bus
+
     def run_controller(self, **kw) -> ControllerRole:
-        self.role = ControllerRole(self.cfg, bus=open_bus(BusConfig(**self.cfg.bus)), **kw)
-        self.role.own_bus = True
+        self.role = ControllerRole(self.cfg, bus=self._bus(self.controller_faults), close_bus=True, **kw)
         self.role.run()
         return self.role
 

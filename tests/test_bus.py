@@ -1,25 +1,30 @@
 """The CANopen path: controller and plant over a bus, against the reference, frame by frame."""
 import struct
 import time
+from pathlib import Path
 
 import can
 import numpy as np
 import pytest
-
 from busrig import Rig
-from controller_rt.master import BootError
-from hil import canopen_schedule as cs
-from hil.config import RunConfig
-from hil.reference import run_reference
-from plant_fmu.cia402 import State
-from plant_fmu.drive import DriveNode, OPERATIONAL
-from plant_fmu.sdo_server import (ABORT_LENGTH, ABORT_NO_OBJECT, ABORT_NO_SUBINDEX, ABORT_READ_ONLY,
-                                  ABORT_VALUE_RANGE)
 
-from pathlib import Path
+from controller_rt.master import BootError
+from hil.can import schedule as cs
+from hil.can.cia import (
+    ABORT_LENGTH,
+    ABORT_NO_OBJECT,
+    ABORT_NO_SUBINDEX,
+    ABORT_READ_ONLY,
+    ABORT_VALUE_RANGE,
+    OPERATIONAL,
+)
+from hil.config import RunConfig
+from hil.experiments.reference import run_reference
+from plant_fmu.cia402 import State
+from plant_fmu.drive import DriveNode
 
 DATA = Path(__file__).parent / "data"
-MASTER_IDS = lambda cid: cid == 0 or cid == 0x80 or 0x200 <= cid < 0x280 or 0x600 <= cid < 0x680
+MASTER_IDS = lambda cid: cid in (0, 0x80, 0x77F) or 0x200 <= cid < 0x280 or 0x600 <= cid < 0x680
 
 
 def split_directions(lines):
@@ -34,10 +39,18 @@ def split_directions(lines):
 def test_boot_and_shutdown_match_the_recorded_sequence(profile):
     with Rig(RunConfig(profile=profile, duration=0.001), listen=True) as rig:
         rig.run_controller()
-        time.sleep(0.1)
+        time.sleep(0.35)  # more than the master's 100 ms heartbeat period, after the NMT stop
         frames = rig.frames()
-    lines = [f"{m.arbitration_id:03X} {bytes(m.data).hex()}" for m in frames
-             if not (0x700 < m.arbitration_id < 0x780 and bytes(m.data) != b"\x00")]  # periodic heartbeats
+    lines, master_hb = [], 0
+    for m in frames:
+        cid, data = m.arbitration_id, bytes(m.data)
+        if cid == 0x77F:  # the master's heartbeat: its first frame is part of the sequence
+            master_hb += 1
+            if master_hb > 1:
+                continue
+        elif 0x700 < cid < 0x780 and data != b"\x00":  # the drives' periodic heartbeats
+            continue
+        lines.append(f"{cid:03X} {data.hex()}")
     first_sync = next(i for i, l in enumerate(lines) if l.startswith("080 "))
     shutdown = next(i for i, l in enumerate(lines) if l[4:8] == "0600" and l.startswith("20"))
     got = lines[:first_sync] + lines[shutdown:]
@@ -46,39 +59,91 @@ def test_boot_and_shutdown_match_the_recorded_sequence(profile):
     # Each side sends in a fixed order; how the two sides interleave on the bus is up to the scheduler.
     assert split_directions(got) == split_directions(want)
     assert rig.role.cyclic.k == 5
+    # the master's heartbeat stops with the shutdown: none after the last NMT stop
+    last_stop = max(i for i, m in enumerate(frames) if m.arbitration_id == 0 and bytes(m.data)[:1] == b"\x02")
+    assert not [m for m in frames[last_stop + 1:] if m.arbitration_id == 0x77F]
 
 
-@pytest.mark.parametrize("profile,controller,contour,number", [
-    ("fd", "dcarc", "circle", 3), ("classical", "arc", "ellipse", 2), ("fd", "pid", "ellipse", 1)])
-def test_lockstep_over_the_bus_equals_the_reference_bit_for_bit(profile, controller, contour, number):
-    cfg = RunConfig(controller=controller, contour=contour, set=number, duration=0.44, profile=profile)
+SET3_RUN_S = 5.0  # past set 3's disturbance (on at 1.86 s, off at 4.86 s)
+
+
+@pytest.mark.parametrize("controller", ["pid", "arc", "dcarc"])
+@pytest.mark.parametrize("contour", ["circle", "ellipse"])
+@pytest.mark.parametrize("number", [1, 2, 3])
+def test_lockstep_over_the_bus_equals_the_reference_bit_for_bit(controller, contour, number):
+    """Every controller x contour x set over the bus, cycle by cycle equal to `hil reference`.
+    Set 3 runs long enough for its disturbance to switch on and off inside the run."""
+    profile = "classical" if controller == "arc" else "fd"
+    duration = SET3_RUN_S if number == 3 else 0.44
+    cfg = RunConfig(controller=controller, contour=contour, set=number, duration=duration, profile=profile)
     with Rig(cfg) as rig:
         rig.run_controller()
         got = rig.cycles()
-    ref = run_reference(RunConfig(controller=controller, contour=contour, set=number, duration=0.44))
-    assert got.size == ref.size == 2200
-    for field in ("enc_x", "enc_y", "cmd_x", "cmd_y", "x", "y", "eps_c", "theta_hat"):
+    ref = run_reference(RunConfig(controller=controller, contour=contour, set=number, duration=duration))
+    assert got.size == ref.size == cfg.cycles
+    for field in ("enc_x", "enc_y", "cmd_x", "cmd_y", "x", "y", "eps_c", "theta_hat", "d_y"):
         np.testing.assert_array_equal(got[field], ref[field], err_msg=field)
     assert rig.plant.counts["late_rpdo"] == 0
+    if number == 3:  # the disturbance was on from 1.86 s to 4.86 s, off before and after
+        on = got["d_y"] != 0
+        assert on.any() and on[0] == on[-1] == False  # noqa: E712
+        assert got["t"][on][0] == pytest.approx(1.86) and got["t"][on][-1] == pytest.approx(4.86 - 2e-4)
 
 
 def test_a_broken_bus_path_fails_the_equivalence():
-    """Dropping one RPDO (the plant keeps the previous torque) must show in the comparison."""
-    cfg = RunConfig(controller="dcarc", duration=0.1, profile="fd")
-    with Rig(cfg) as rig:
-        real = rig.plant.on_rpdo
-        calls = {"n": 0}
+    """Losing one RPDO on the way to the plant (which then keeps the previous torque) must show."""
+    seen = {"rpdo": 0}
 
-        def lossy(cob_id, data):
-            calls["n"] += 1
-            if calls["n"] != 100:
-                real(cob_id, data)
-        rig.plant.on_rpdo = lossy
+    def lose_the_100th_rpdo(msg):
+        if msg.arbitration_id == 0x201:
+            seen["rpdo"] += 1
+            if seen["rpdo"] == 100:
+                return ()
+        return (msg,)
+
+    cfg = RunConfig(controller="dcarc", duration=0.1, profile="fd")
+    with Rig(cfg, plant_faults=(None, lose_the_100th_rpdo)) as rig:
         rig.run_controller()
         got = rig.cycles()
     ref = run_reference(RunConfig(controller="dcarc", duration=0.1))
     assert not np.array_equal(got["enc_x"], ref["enc_x"]) or not np.array_equal(got["enc_y"], ref["enc_y"])
     assert rig.plant.counts["late_rpdo"] == 1
+
+
+def test_heartbeat_loss_faults_the_drive_and_the_controller_stops():
+    """The master's heartbeat stops reaching the drive: after its consumer time (0x1016, here
+    200 ms) the drive faults with EMCY 0x8130 and FAULT in its statusword, stops applying torque,
+    and the controller, which sees FAULT in the next TPDO, ends the run."""
+    from controller_rt.cyclic import CyclicError
+
+    state = {"syncs": 0}
+
+    def lose_heartbeats_after_500_syncs(msg):
+        if msg.arbitration_id == 0x080:
+            state["syncs"] += 1
+        if msg.arbitration_id == 0x77F and state["syncs"] > 500:
+            return ()
+        return (msg,)
+
+    cfg = RunConfig(profile="fd", duration=20.0, consumer_timeout_ms=200)
+    with Rig(cfg, listen=True, plant_faults=(None, lose_heartbeats_after_500_syncs)) as rig:
+        with pytest.raises(CyclicError, match=r"FAULT"):
+            rig.run_controller()
+        time.sleep(0.1)
+        frames = rig.frames()
+        rows = rig.plant.record()
+        node = rig.plant.nodes[0]
+    emcy = [m for m in frames if m.arbitration_id == 0x81]
+    assert emcy and struct.unpack_from("<H", bytes(emcy[0].data))[0] == 0x8130
+    assert all(d.state is State.FAULT for d in node.cia402)
+    # the fault came 200 ms (plus at most one heartbeat check, 100 ms) after the last heartbeat,
+    # and the controller stopped within two cycles of the first TPDO that carried it
+    sync_ids = [i for i, m in enumerate(frames) if m.arbitration_id == 0x080]
+    i_emcy = frames.index(emcy[0])
+    after = [i for i in sync_ids if i > i_emcy]
+    assert len(after) <= 3, f"{len(after)} SYNCs after the fault"
+    assert rig.role.cyclic.k < cfg.cycles
+    assert rows["torque_x"][-1] == 0 and rows["torque_y"][-1] == 0
 
 
 def test_unknown_node_is_a_clear_error():
@@ -168,8 +233,8 @@ def test_wrong_length_and_unknown_frames_are_survived():
 @pytest.mark.parametrize("profile", ["fd", "classical"])
 def test_a_capture_decodes_into_the_recorded_counts_and_commands(tmp_path, profile, capsys):
     """The same decoder reads can-utils' `candump -l` files in the vcan tests."""
+    from hil.can.decode import decode_capture
     from hil.cli import main
-    from hil.decode import decode_capture
 
     with Rig(RunConfig(profile=profile, duration=0.1), listen=True) as rig:
         rig.run_controller()

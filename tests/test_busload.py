@@ -2,10 +2,19 @@ import argparse
 
 import pytest
 
-from hil import busload as bl
-from hil.busload import (ScheduleError, budget, check_schedule, cycle_frames, fd_length,
-                         format_budget, frame_bits_classical, frame_bits_fd, frame_time_fd)
-
+from hil.can import busload as bl
+from hil.can.busload import (
+    ScheduleError,
+    budget,
+    check_schedule,
+    cycle_frames,
+    fd_length,
+    format_budget,
+    frame_bits_classical,
+    frame_bits_fd,
+    frame_time_fd,
+)
+from hil.errors import ConfigError
 
 # --- classical CAN: Davis et al. 2007 / can-utils canframelen.h ------------------------------
 
@@ -23,7 +32,7 @@ def test_classical_table_at_1mbit(s, us):
 
 
 def test_classical_rejects_more_than_8_bytes():
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         frame_bits_classical(9)
 
 
@@ -74,7 +83,7 @@ def test_fd_length_rounding(given, rounded):
 
 @pytest.mark.parametrize("bad", [-1, 65])
 def test_fd_length_out_of_range(bad):
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         fd_length(bad)
 
 
@@ -94,7 +103,7 @@ def test_cycle_frames_fd():
 
 
 def test_cycle_frames_unknown_profile():
-    with pytest.raises(ValueError, match="profile"):
+    with pytest.raises(ConfigError, match="profile"):
         cycle_frames("ethercat")
 
 
@@ -157,7 +166,7 @@ def test_format_budget_lists_frames_and_totals():
 
 
 def test_data_bitrate_rejected_for_classical():
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         budget("classical", 1e-3, 1e6, 5e6)
 
 
@@ -175,3 +184,19 @@ def test_cli_exit_codes(capsys):
     out = capsys.readouterr()
     assert "242.5 %" in out.out
     assert "refused" in out.err and "650 µs" in out.err
+
+
+def test_cli_refusal_starts_on_its_own_line_after_the_table():
+    """stdout and stderr into one pipe, with Python's default buffering (block-buffered stdout)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    r = subprocess.run([sys.executable, "-m", "hil.can.busload", "--profile", "classical", "--period", "0.0002",
+                        "--bitrate", "1000000"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                       timeout=60, env=env)
+    assert r.returncode == 1
+    table, _, refusal = r.stdout.partition("hil busload: refused:")
+    assert table.startswith("profile classical") and table.endswith("650 µs\n"), r.stdout
+    assert "242.5 %" in refusal

@@ -1,22 +1,29 @@
 import pytest
 
-from hil import canopen_schedule as cs
-from hil.canopen_schedule import (ClassicalProfile, FdProfile, FrameError, torque_to_volts,
-                                  volts_to_torque)
+from hil.can import cia
+from hil.can import schedule as cs
+from hil.can.schedule import (
+    ClassicalProfile,
+    FdProfile,
+    FrameError,
+    torque_to_volts,
+    volts_to_torque,
+)
+from hil.errors import ConfigError
 
 
 def test_cob_id_constants():
-    assert (cs.NMT, cs.SYNC) == (0x000, 0x080)
-    assert cs.emcy_id(3) == 0x083
-    assert cs.tpdo1_id(3) == 0x183
-    assert cs.rpdo1_id(3) == 0x203
-    assert cs.sdo_tx_id(3) == 0x583
-    assert cs.sdo_rx_id(3) == 0x603
-    assert cs.heartbeat_id(3) == 0x703
-    with pytest.raises(ValueError):
-        cs.tpdo1_id(0)
-    with pytest.raises(ValueError):
-        cs.tpdo1_id(128)
+    assert (cia.NMT, cia.SYNC) == (0x000, 0x080)
+    assert cia.emcy_id(3) == 0x083
+    assert cia.tpdo1_id(3) == 0x183
+    assert cia.rpdo1_id(3) == 0x203
+    assert cia.sdo_tx_id(3) == 0x583
+    assert cia.sdo_rx_id(3) == 0x603
+    assert cia.heartbeat_id(3) == 0x703
+    with pytest.raises(ConfigError):
+        cia.tpdo1_id(0)
+    with pytest.raises(ConfigError):
+        cia.tpdo1_id(128)
 
 
 # --- torque scaling ----------------------------------------------------------------------
@@ -82,8 +89,8 @@ def test_classical_tpdo_round_trip():
     frames = p.encode_tpdo((0x0237, 0x0250), -123456, 2**31 - 1)
     assert all(len(d) == 6 for _, d in frames)
     assert frames[0][1] == bytes([0x37, 0x02]) + (-123456).to_bytes(4, "little", signed=True)
-    assert p.decode_tpdo(*frames[0]) == (0, 0x0237, -123456)
-    assert p.decode_tpdo(*frames[1]) == (1, 0x0250, 2**31 - 1)
+    assert p.decode_tpdo(*frames[0]) == (0, 0x0237, -123456, None, None)
+    assert p.decode_tpdo(*frames[1]) == (1, 0x0250, 2**31 - 1, None, None)
 
 
 @pytest.mark.parametrize("length", [0, 5, 7, 8])
@@ -113,7 +120,7 @@ def test_out_of_range_values_raise_frame_error():
 
 
 def test_classical_needs_two_distinct_nodes():
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         ClassicalProfile((1, 1))
 
 
@@ -133,7 +140,7 @@ def test_fd_tpdo_round_trip():
     p = FdProfile(node_id=4)
     [(cob, data)] = p.encode_tpdo((0x0237, 0x0208), 100, -100)
     assert cob == 0x184 and len(data) == 12
-    assert p.decode_tpdo(cob, data) == (None, (0x0237, 0x0208), (100, -100))
+    assert p.decode_tpdo(cob, data) == (None, (0x0237, 0x0208), (100, -100), None, None)
 
 
 def test_fd_wrong_length():
@@ -149,7 +156,7 @@ def test_fd_wrong_length():
 def test_make_profile():
     assert isinstance(cs.make_profile("classical"), ClassicalProfile)
     assert cs.make_profile("fd", [3]).node_id == 3
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         cs.make_profile("nope")
 
 
@@ -181,3 +188,25 @@ def test_filters_match_like_the_kernel():
 
     assert passes(0x181) and passes(0x082) and passes(0x701)
     assert not passes(0x080) and not passes(0x201) and not passes(0x581)
+
+
+def test_stamped_tpdos_carry_the_sync_counter_and_the_latch_time():
+    """The stamped mappings: FD adds 0x1013 (U32 µs) and 0x2100 (U8) and pads to a CAN FD length
+    (17 -> 20 bytes); classical adds only the counter (7 bytes: a time stamp does not fit)."""
+    from hil.can import cia
+
+    fd = FdProfile(1, stamped=True)
+    assert fd.tpdo_struct.size == 20 and fd.tpdo_entries[-2:] == [
+        cs.mapping_entry(cia.HIGH_RESOLUTION_TIME_STAMP, 32), cs.mapping_entry(cia.SYNC_COUNTER_ECHO, 8)]
+    [(cob, data)] = fd.encode_tpdo((0x0237, 0x0208), 100, -100, counter=cs.sync_counter(241), stamp_us=2**32 + 5)
+    assert len(data) == 20
+    assert fd.decode_tpdo(cob, data) == (None, (0x0237, 0x0208), (100, -100), 2, 5)  # U32 wraps
+    cl = ClassicalProfile((1, 2), stamped=True)
+    frames = cl.encode_tpdo((0x0237, 0x0250), 7, 8, counter=9, stamp_us=12345)
+    assert [len(d) for _, d in frames] == [7, 7]
+    assert cl.decode_tpdo(*frames[1]) == (1, 0x0250, 8, 9, None)
+    # a plain drive's 12-byte TPDO does not decode as a stamped one, and back
+    with pytest.raises(FrameError):
+        fd.decode_tpdo(0x181, bytes(12))
+    with pytest.raises(FrameError):
+        FdProfile(1).decode_tpdo(0x181, bytes(20))

@@ -2,8 +2,13 @@ from pathlib import Path
 
 import pytest
 
-from plant_fmu import cia402
-from plant_fmu.cia402 import Cia402Drive, Command, State, decode_command, state_from_statusword
+from plant_fmu.cia402 import (
+    Cia402Drive,
+    Command,
+    State,
+    decode_command,
+    state_from_statusword,
+)
 
 S = State
 EDS = Path(__file__).resolve().parents[1] / "plant_fmu" / "gantry.eds"

@@ -306,14 +306,48 @@ def test_unknown_parameter_name(fmus):
 
 
 @pytest.mark.parametrize("v", VERSIONS)
-def test_unknown_value_reference_is_logged(fmus, v):
-    g = GantryFMU(fmus[v])
-    vr = (ctypes.c_uint32 * 1)(999)
-    buf = (ctypes.c_double * 1)()
-    args = (g._c, vr, 1, buf) if v == 2 else (g._c, vr, 1, buf, 1)
-    assert g._get_real(*args) == 3
-    assert any("999" in m for m in g._log)
-    g.close()
+def test_unknown_value_reference_is_logged(fmus, v, tmp_path):
+    """Through FMPy's own API (as any FMI tool would call it): reading a value reference the
+    model does not have fails with status ERROR and the FMU says why in its log."""
+    import fmpy
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmus[v]))
+    unzipdir = fmpy.extract(str(fmus[v]), unzipdir=str(tmp_path / "fmu"))
+    messages = []
+    kw = dict(guid=md.guid, unzipDirectory=unzipdir, modelIdentifier=md.coSimulation.modelIdentifier,
+              instanceName="probe")
+    if v == 2:
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (
+            FMU2Slave,
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
+        from fmpy.logging import addLoggerProxy
+
+        fmu = FMU2Slave(**kw)
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(lambda env, name, status, cat, msg: messages.append(msg.decode()))
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(ctypes.byref(cb))
+        fmu.instantiate(callbacks=cb)
+        read = fmu.getReal
+    else:
+        from fmpy.fmi3 import FMU3Slave
+
+        fmu = FMU3Slave(**kw)
+        fmu.instantiate(logMessage=lambda env, status, cat, msg: messages.append(msg.decode()))
+        read = fmu.getFloat64
+    try:
+        with pytest.raises(Exception, match=r"(GetReal|GetFloat64) failed with status 3 \(error\)"):
+            read([999])
+        assert any("999" in m for m in messages), messages
+    finally:
+        fmu.freeInstance()
 
 
 @pytest.mark.parametrize("v", VERSIONS)

@@ -1,14 +1,23 @@
 """Checks that would catch a wrong derivation of the paper's control laws."""
-import math
 
 import numpy as np
 import pytest
 
 from controller_rt.laws import get_law
-from controller_rt.laws.gains import THETA_MAX, THETA_MIN, ArcGains, DcarcGains, PidGains
+from controller_rt.laws.gains import (
+    THETA_MAX,
+    THETA_MIN,
+    ArcGains,
+    DcarcGains,
+    PidGains,
+)
 from controller_rt.laws.projection import adapt, proj
 from controller_rt.laws.regressor import (
-    desired_regressor, psi_times, regressor, smooth_sign, task_errors,
+    desired_regressor,
+    psi_times,
+    regressor,
+    smooth_sign,
+    task_errors,
 )
 from hil.contours import CIRCLE, ELLIPSE, task_matrices
 

@@ -13,9 +13,11 @@ import os
 import numpy as np
 import pytest
 
-from hil import realtime as rt
-from hil.realtime import DeadlineClock, NaiveClock, SetupStep, format_setup
-from hil import timing
+from hil.errors import TimingError
+from hil.rt import setup as rt
+from hil.rt import timing as timing
+from hil.rt.clock import DeadlineClock, NaiveClock
+from hil.rt.setup import SetupStep, format_setup
 
 P = 200_000  # 200 µs in ns
 STEP_NAMES = ["sched_fifo", "mlockall", "affinity", "timer_slack", "gc"]
@@ -333,7 +335,7 @@ def test_parse_cyclictest_two_threads():
 
 
 def test_parse_cyclictest_rejects_garbage():
-    with pytest.raises(ValueError):
+    with pytest.raises(TimingError):
         timing.parse_cyclictest_histogram("# nothing here\n")
 
 
@@ -386,5 +388,7 @@ def test_real_deadline_clock_2000_ticks():
           f"wake p50 {s['wake_p50_us']:.1f} p99 {s['wake_p99_us']:.1f} "
           f"p99.9 {w['p999_us']:.0f} max {s['wake_max_us']:.1f} µs, "
           f"overruns {c.overruns} skipped {c.skipped}")
-    assert min(lats) >= 0
+    # every tick was served once, in order; a tick is missing only where an overrun skipped it
+    assert ks.tolist() == sorted(set(ks.tolist())) and ks[-1] < 2_000
+    assert ks[-1] + 1 - len(ks) <= c.skipped  # every tick not served was skipped (some past the end)
     assert abs(slope_ns - 200_000) < 0.01 * 200_000

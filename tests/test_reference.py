@@ -1,6 +1,5 @@
 """`hil reference`: the in-process closed loop that every bus path is checked against."""
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -10,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.canopen_schedule import torque_to_volts
+from hil.can.schedule import torque_to_volts
 from hil.cli import main
+from hil.drives import PRESETS
 from hil.record import load_cycles
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,9 +42,10 @@ def test_indexes_contract(short_run):
 
 
 def test_one_period_delay_and_quantisation(short_run):
-    c = load_cycles(short_run / "cycles.npz")
-    # commands are 16-bit codes of 10/32767 V
-    np.testing.assert_array_equal(c["u_x"], [torque_to_volts(int(v)) for v in c["cmd_x"]])
+    c = load_cycles(short_run / "cycles.rec")
+    # commands are 16-bit codes of 10/32767 V (the bench's drive description), to the last bit
+    np.testing.assert_allclose(c["u_x"], [torque_to_volts(int(v)) for v in c["cmd_x"]], rtol=1e-15, atol=0)
+    np.testing.assert_array_equal(c["u_x"], [PRESETS["bench"].x.code_to_volts(int(v)) for v in c["cmd_x"]])
     assert 10.0 / 32767 <= 0.31e-3
     # the command computed in cycle k acts over [t_{k+1}, t_{k+2}]: the force sampled at t_{k+2}
     fc = 100.0  # force_constant [N/V]
@@ -82,13 +83,40 @@ def test_ctrl_c_keeps_the_completed_cycles(tmp_path):
     assert proc.returncode == 130, err.decode()
     idx = json.loads((out / "indexes.json").read_text())
     assert 0 < idx["cycles"] < 3_000_000
-    assert load_cycles(out / "cycles.npz").size == idx["cycles"]
+    assert load_cycles(out / "cycles.rec").size == idx["cycles"]
 
 
 def test_pipelined_reference_has_two_periods_of_delay(tmp_path):
     from hil.config import RunConfig
-    from hil.reference import run_reference
+    from hil.experiments.reference import run_reference
 
     c = run_reference(RunConfig(duration=0.05, pipeline=True))
     np.testing.assert_allclose(c["force_x"][3:], 100.0 * c["u_x"][:-3], rtol=1e-12, atol=1e-12)
     assert np.all(c["force_x"][:3] == 0.0)
+
+
+def test_rows_are_built_by_name_in_the_dtype_order():
+    """The row helpers take their field order from the dtypes: keywords in any order land in the
+    right column, and a missing or unknown field is an error, never a shifted row."""
+    from hil.record import (
+        CONTROLLER_DTYPE,
+        CYCLE_DTYPE,
+        PLANT_DTYPE,
+        ControllerRow,
+        CycleRow,
+        PlantRow,
+    )
+
+    for helper, dtype in ((CycleRow, CYCLE_DTYPE), (ControllerRow, CONTROLLER_DTYPE), (PlantRow, PLANT_DTYPE)):
+        assert helper._fields == dtype.names
+        values = {name: (float(i + 1),) * 8 if dtype.fields[name][0].shape else i + 1
+                  for i, name in enumerate(dtype.names)}
+        rows = np.zeros(2, dtype)
+        rows[0] = helper(**values)
+        rows[1] = helper(**dict(reversed(list(values.items()))))
+        for i, name in enumerate(dtype.names):
+            assert np.all(rows[name] == i + 1), name
+        with pytest.raises(TypeError):
+            helper(**{k: v for k, v in values.items() if k != "k"})
+        with pytest.raises(TypeError):
+            helper(**values, no_such_field=0)

@@ -2,7 +2,6 @@
 import json
 import os
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -10,13 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil import run as hilrun
-from hil.bus import BusConfig
 from hil.cli import main
-from hil.config import RunConfig
+from hil.config import BusConfig, RunConfig
+from hil.experiments import run as hilrun
+from hil.experiments.reference import run_reference
 from hil.indexes import compute_indexes
 from hil.record import load_cycles
-from hil.reference import run_reference
 
 ROOT = Path(__file__).resolve().parents[1]
 needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="udp_multicast runs in a private network namespace, which needs root")
@@ -31,16 +29,18 @@ def namespaces():
 def test_udp_multicast_in_a_namespace_equals_the_reference(tmp_path, profile):
     before = namespaces()
     out = tmp_path / "run"
+    # set 3 for 5 s: its disturbance switches on (1.86 s) and off (4.86 s) inside the run
     args = ["run", "--bus", "udp_multicast", "--profile", profile, "--controller", "arc", "--contour",
-            "ellipse", "--set", "3", "--duration", "0.7", "--out", str(out)]
+            "ellipse", "--set", "3", "--duration", "5.0", "--out", str(out)]
     if profile == "classical":
         args += ["--period", "0.001"]  # fits classical CAN at 1 Mbit/s
     assert main(args) == 0
-    got = load_cycles(out / "cycles.npz")
+    got = load_cycles(out / "cycles.rec")
     period = 0.001 if profile == "classical" else 0.0002
-    ref = run_reference(RunConfig(controller="arc", contour="ellipse", set=3, duration=0.7, period=period))
+    ref = run_reference(RunConfig(controller="arc", contour="ellipse", set=3, duration=5.0, period=period))
     assert got.size == ref.size
-    for field in ("enc_x", "enc_y", "cmd_x", "cmd_y", "x", "y"):
+    assert (ref["d_y"] != 0).any() and ref["d_y"][-1] == 0
+    for field in ("enc_x", "enc_y", "cmd_x", "cmd_y", "x", "y", "d_y"):
         np.testing.assert_array_equal(got[field], ref[field], err_msg=field)
     idx = json.loads((out / "indexes.json").read_text())
     assert idx["late_rpdo"] == 0 and idx["cycles"] == ref.size
@@ -72,9 +72,9 @@ def test_bad_fmu_is_a_clear_error(tmp_path, capsys):
 
 @needs_root
 def test_when_the_plant_dies_the_controller_stops_within_100_ms(tmp_path):
-    """The supervisor polls every 5 ms and gives SIGTERM 80 ms before SIGKILL, so the controller is
-    gone about 85 ms after the plant. The check allows 150 ms: the extra 50 ms is scheduling noise
-    on a loaded 2-core VM, not part of the design."""
+    """The supervisor polls every 5 ms and gives SIGTERM 50 ms before SIGKILL, so the controller is
+    gone at most about 55 ms after the plant (sooner when it handles SIGTERM at once). The check
+    is the README's 100 ms: the 45 ms left are for scheduling noise on a loaded 2-core VM."""
     before = namespaces()
     cfg = RunConfig(duration=60.0)
     cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
@@ -95,23 +95,25 @@ def test_when_the_plant_dies_the_controller_stops_within_100_ms(tmp_path):
         hilrun.run(cfg, tmp_path, busload, on_start=killer)
     threads[0].join(5)
     print(f"controller gone {1000 * seen['dt']:.1f} ms after the plant died")
-    assert seen["dt"] < 0.150, seen
+    assert seen["dt"] < 0.100, seen
     assert namespaces() == before
     # what was recorded up to the death is kept
-    assert (tmp_path / "controller.npy").exists()
+    assert (tmp_path / "controller.rec").exists()
 
 
 def test_compose_file_commands_are_valid_cli_invocations():
     import yaml
 
     from controller_rt.__main__ import build_parser as controller_parser
+    from hil.cli import build_parser as hil_parser
     from hil.role import config_from_args
     from plant_fmu.__main__ import build_parser as plant_parser
 
     compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
     services = compose["services"]
-    assert {"plant", "controller", "zenoh"} <= set(services)
+    assert {"plant", "controller", "zenoh", "logger"} <= set(services)
     parsers = {"hil-plant": plant_parser, "hil-controller": controller_parser}
+    run_ids, hubs = set(), set()
     for name in ("plant", "controller"):
         svc = services[name]
         assert svc["network_mode"] == "host"  # to share the host's vcan0
@@ -119,13 +121,27 @@ def test_compose_file_commands_are_valid_cli_invocations():
         args = parsers[cmd[0]]().parse_args(cmd[1:])  # argparse exits on a bad option
         cfg = config_from_args(args)  # and the values must make a valid configuration
         assert cfg.bus["interface"] == "socketcan" and cfg.bus["channel"] == "vcan0"
+        run_ids.add(cfg.run_id)
+        hubs.update(cfg.telemetry_connect)
+    logger = services["logger"]
+    assert logger["command"][:2] == ["hil", "logger"] and logger["network_mode"] == "host"
+    largs = hil_parser().parse_args(logger["command"][1:])
+    run_ids.add(largs.run_id)
+    hubs.update(largs.connect)
+    assert len(run_ids) == 1 and None not in run_ids  # the roles publish where the logger records
+    zenoh_cmd = services["zenoh"]["command"]
+    assert hubs == {zenoh_cmd[zenoh_cmd.index("--listen") + 1]} == {"tcp/127.0.0.1:7447"}
+    assert "--no-multicast-scouting" in zenoh_cmd
     assert services["zenoh"]["image"].startswith("eclipse/zenoh")
     assert services["zenoh"]["network_mode"] == "host"
+    assert largs.out.startswith("/results/") and "./results:/results" in logger["volumes"]
 
 
-def _bench_sockets(pids):
-    """(local address, pid) of every TCP/UDP socket the given processes hold, from `ss -tunap`."""
-    out = subprocess.run(["ss", "-tunapH"], capture_output=True, text=True).stdout
+def _bench_sockets(pids, netns_name=None):
+    """(local address, pid) of every TCP/UDP socket the given processes hold, from `ss -tunap`
+    (run inside the network namespace `netns_name` if given)."""
+    prefix = ["ip", "netns", "exec", netns_name] if netns_name else []
+    out = subprocess.run(prefix + ["ss", "-tunapH"], capture_output=True, text=True).stdout
     found = []
     for line in out.splitlines():
         for pid in pids:
@@ -136,6 +152,9 @@ def _bench_sockets(pids):
 
 @needs_root
 def test_no_bench_socket_on_a_non_loopback_address(tmp_path):
+    """On the host, every socket of the bench's processes is on loopback (the telemetry hub);
+    inside the run's private namespace, where the roles' CAN sockets live, loopback is the only
+    interface there is, so a socket bound to any address there cannot reach another machine."""
     cfg = RunConfig(duration=4.0, telemetry_hub="tcp/127.0.0.1:17611")
     cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
     seen = {}
@@ -143,7 +162,12 @@ def test_no_bench_socket_on_a_non_loopback_address(tmp_path):
     def watch(procs):
         def go():
             time.sleep(2.0)  # booted and cycling
-            seen["sockets"] = _bench_sockets([p.pid for p in procs.values()] + [os.getpid()])
+            pids = [p.pid for p in procs.values()] + [os.getpid()]
+            seen["sockets"] = _bench_sockets(pids)
+            ns = cfg.bus["netns"]
+            seen["ns_sockets"] = _bench_sockets(pids, ns)
+            seen["ns_links"] = subprocess.run(["ip", "netns", "exec", ns, "ip", "-o", "link", "show"],
+                                              capture_output=True, text=True).stdout
         t = threading.Thread(target=go, daemon=True)
         t.start()
         seen["thread"] = t
@@ -153,24 +177,31 @@ def test_no_bench_socket_on_a_non_loopback_address(tmp_path):
     socks = seen["sockets"]
     assert any("127.0.0.1:17611" in a for a, _ in socks)  # the hub is there, so ss did see the bench
     bad = [a for a, _ in socks if not (a.startswith("127.") or a.startswith("[::1]"))]
-    assert not bad, bad  # (the roles' CAN sockets live in the private namespace, invisible here)
+    assert not bad, bad
+    roles = {pid for _, pid in seen["ns_sockets"]}
+    assert len(roles) >= 2, seen["ns_sockets"]  # the plant's and the controller's CAN sockets
+    links = [line.split(":")[1].strip() for line in seen["ns_links"].splitlines()]
+    assert links == ["lo"], seen["ns_links"]
 
 
 @needs_root
-def test_killing_the_logger_fails_the_run_and_leaves_a_readable_recording(tmp_path):
-    from hil.report import read_recording
+def test_killing_the_logger_over_udp_multicast_leaves_the_run_going_and_a_readable_recording(tmp_path):
+    """Telemetry is not in the control path (issue 12): the logger dies, the run completes with
+    its indexes from the roles' own records, and names what was lost."""
+    from hil.telemetry.recording import read_recording
 
-    cfg = RunConfig(duration=30.0, telemetry_hub="tcp/127.0.0.1:17612")
+    cfg = RunConfig(duration=3.0, telemetry_hub="tcp/127.0.0.1:17612")
     cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
 
     def kill_logger(procs):
         def go():
-            time.sleep(3.0)
+            time.sleep(1.5)
             procs["logger"].kill()
         threading.Thread(target=go, daemon=True).start()
 
-    with pytest.raises(hilrun.RunError, match=r"logger was killed by SIGKILL during the run"):
-        hilrun.run(cfg, tmp_path, busload, on_start=kill_logger)
+    idx = hilrun.run(cfg, tmp_path, busload, on_start=kill_logger)
+    assert idx["outcome"] == "completed" and idx["cycles"] == cfg.cycles
+    assert "logger was killed by SIGKILL during the run" in idx["faults"]["telemetry_lost"]
     rec = read_recording(tmp_path / "recording.mcap")
     assert rec.controller.size > 1000 and rec.plant.size > 1000  # what was flushed before the kill
     assert main(["report", str(tmp_path / "recording.mcap"), "--out", str(tmp_path / "offline")]) == 0

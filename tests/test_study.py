@@ -3,9 +3,9 @@ import pytest
 
 from controller_rt.laws.gains import ArcGains, DcarcGains, PidGains, rescaled
 from hil.config import RunConfig
+from hil.experiments.reference import run_reference
+from hil.experiments.study import format_study
 from hil.indexes import compute_indexes
-from hil.reference import run_reference
-from hil.study import format_study
 
 
 def test_rescaling_scales_bandwidth():
@@ -18,7 +18,9 @@ def test_rescaling_scales_bandwidth():
     assert d.Lambda == pytest.approx((20.0, 6.0)) and d.Ks == pytest.approx((20.0, 12.0))
     assert d.K_eps == pytest.approx((200.0, 200.0)) and d.Ka == DcarcGains().Ka
     assert d.Gamma == DcarcGains().Gamma
-    assert rescaled(ArcGains(), 1.0) is not None and rescaled(ArcGains(), 1.0).Ks == ArcGains().Ks
+    assert rescaled(ArcGains(), 1.0) == ArcGains() and rescaled(DcarcGains(), 1.0) == DcarcGains()
+    a = rescaled(ArcGains(), r)
+    assert a.Lambda == pytest.approx((20.0, 6.0)) and a.Ks == pytest.approx((20.0, 12.0)) and a.Gamma == ArcGains().Gamma
 
 
 @pytest.mark.parametrize("controller", ["pid", "dcarc"])
@@ -41,4 +43,4 @@ def test_study_table_names_what_failed():
     rows = [{"period_ms": 1.0, "gains": "paper", "gain_scale": 1.0, "reference": ref, "realtime": None,
              "error": "plant exited with code 3"}]
     text = format_study(rows)
-    assert "plant exited with code 3" in text and "| 1 ms | paper (×1) | 1.00 | 2.00 | nan | nan |" in text
+    assert "plant exited with code 3" in text and "| 1 ms | paper (×1) | 1.00 | 2.00 | – | – | – | plant exited with code 3 |" in text

@@ -4,13 +4,11 @@ Every session here is loopback only (tcp/127.0.0.1 on a random port in 17000-179
 socket under /tmp), with multicast scouting and gossip off; every test is bounded in time, closes
 its sessions, removes the /dev/shm zenoh files it created and leaves no process behind.
 """
-import glob
 import json
 import math
 import os
 import random
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -18,42 +16,35 @@ import threading
 import time
 from pathlib import Path
 
+import loopback
 import numpy as np
 import pytest
 import zenoh
+from loopback import no_leftover_shm  # noqa: F401 (an autouse fixture)
 
-from hil import telemetry as tm
 from hil.config import RunConfig
+from hil.errors import TelemetryError
+from hil.experiments.reference import run_reference
 from hil.indexes import compute_indexes
 from hil.record import CONTROLLER_DTYPE, PLANT_DTYPE
-from hil.reference import run_reference
+from hil.telemetry.codec import TELEMETRY_DTYPES, cycles_key, decode_batch, encode_batch
+from hil.telemetry.publisher import Publisher
+from hil.telemetry.session import (
+    client_config,
+    loopback_session,
+    remove_unix_socket,
+    router_config,
+    unix_endpoint,
+    unix_socket_path,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 # -- fixtures --------------------------------------------------------------------------------
 
-@pytest.fixture(autouse=True)
-def no_leftover_shm():
-    before = set(glob.glob("/dev/shm/*zenoh*"))
-    yield
-    for path in set(glob.glob("/dev/shm/*zenoh*")) - before:
-        try:
-            os.unlink(path)
-        except OSError:
-            pass
-
-
 def free_port() -> int:
-    for _ in range(100):
-        port = random.randint(17000, 17999)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-                return port
-            except OSError:
-                continue
-    raise RuntimeError("no free port in 17000-17999")
+    return loopback.free_port(17000)
 
 
 @pytest.fixture
@@ -128,41 +119,41 @@ def test_configs_stay_on_loopback():
     def get(cfg, key):
         return json.loads(cfg.get_json(key))
 
-    r = tm.router_config(["tcp/127.0.0.1:17001", tm.unix_endpoint("x y")])
+    r = router_config(["tcp/127.0.0.1:17001", unix_endpoint("x y")])
     assert get(r, "mode") == "router"
     assert get(r, "scouting/multicast/enabled") is False
     assert get(r, "scouting/gossip/enabled") is False
     assert get(r, "listen/endpoints") == ["tcp/127.0.0.1:17001", "unixsock-stream//tmp/hil-x_y.sock"]
     assert get(r, "connect/endpoints") == []
-    c = tm.client_config(["tcp/127.0.0.1:17001"])
+    c = client_config(["tcp/127.0.0.1:17001"])
     assert get(c, "mode") == "client" and get(c, "listen/endpoints") == []
     assert get(c, "scouting/multicast/enabled") is False and get(c, "scouting/gossip/enabled") is False
     for bad in ("tcp/0.0.0.0:7447", "tcp/192.168.1.2:7447", "udp/127.0.0.1:7447", "tcp/[::]:7447"):
-        with pytest.raises(ValueError, match="endpoint"):
-            tm.router_config([bad])
+        with pytest.raises(TelemetryError, match="endpoint"):
+            router_config([bad])
 
 
 def test_batch_roundtrip_and_errors():
-    rows = np.zeros(3, tm.TELEMETRY_DTYPES["plant"])
+    rows = np.zeros(3, TELEMETRY_DTYPES["plant"])
     rows["seq"] = [7, 8, 9]
     rows["x"] = [0.1, 0.2, 0.3]
-    payload = tm.encode_batch("plant", rows)
-    assert len(payload) == 20 + 3 * 105
-    role, got = tm.decode_batch(payload)
+    payload = encode_batch("plant", rows)
+    assert len(payload) == 20 + 3 * 121
+    role, got = decode_batch(payload)
     assert role == "plant" and np.array_equal(got, rows)
-    assert tm.TELEMETRY_DTYPES["controller"].itemsize == 177
-    assert tm.TELEMETRY_DTYPES["controller"].names[0] == "seq"
-    assert tm.TELEMETRY_DTYPES["controller"].names[1:] == CONTROLLER_DTYPE.names
-    with pytest.raises(ValueError, match="magic"):
-        tm.decode_batch(b"XXXX" + payload[4:])
-    with pytest.raises(ValueError, match="version 2"):
-        tm.decode_batch(payload[:4] + struct.pack("<H", 2) + payload[6:])
-    with pytest.raises(ValueError, match="size"):
-        tm.decode_batch(payload[:-1])
-    with pytest.raises(ValueError, match="shorter"):
-        tm.decode_batch(payload[:10])
-    with pytest.raises(ValueError, match="role code"):
-        tm.decode_batch(payload[:6] + b"\x05" + payload[7:])
+    assert TELEMETRY_DTYPES["controller"].itemsize == 194
+    assert TELEMETRY_DTYPES["controller"].names[0] == "seq"
+    assert TELEMETRY_DTYPES["controller"].names[1:] == CONTROLLER_DTYPE.names
+    with pytest.raises(TelemetryError, match="magic"):
+        decode_batch(b"XXXX" + payload[4:])
+    with pytest.raises(TelemetryError, match="version 2"):  # the schema before the cycle's parts
+        decode_batch(payload[:4] + struct.pack("<H", 2) + payload[6:])
+    with pytest.raises(TelemetryError, match="size"):
+        decode_batch(payload[:-1])
+    with pytest.raises(TelemetryError, match="shorter"):
+        decode_batch(payload[:10])
+    with pytest.raises(TelemetryError, match="role code"):
+        decode_batch(payload[:6] + b"\x05" + payload[7:])
 
 
 # -- an outside subscriber, with only the documented schema ------------------------------------
@@ -174,11 +165,13 @@ DOC_ROWS = {
                  ("cmd_x", "<i2"), ("cmd_y", "<i2"), ("u_x", "<f8"), ("u_y", "<f8"), ("xd", "<f8"),
                  ("yd", "<f8"), ("eps_c", "<f8"), ("eps_t", "<f8"), ("theta_hat", "<f8", (8,)),
                  ("sync_ns", "<i8"), ("wake_ns", "<i8"), ("compute_ns", "<i8"),
-                 ("sync_to_rpdo_ns", "<i8"), ("overrun", "u1")]),
+                 ("sync_to_rpdo_ns", "<i8"), ("tpdo_in_ns", "<i8"), ("tpdo_read_ns", "<i8"),
+                 ("overrun", "u1"), ("held", "u1")]),
     1: np.dtype([("seq", "<u8"), ("k", "<u4"), ("t", "<f8"), ("enc_x", "<i4"), ("enc_y", "<i4"),
                  ("x", "<f8"), ("y", "<f8"), ("vx", "<f8"), ("vy", "<f8"), ("force_x", "<f8"),
                  ("force_y", "<f8"), ("d_x", "<f8"), ("d_y", "<f8"), ("torque_x", "<i2"),
-                 ("torque_y", "<i2"), ("sync_period_s", "<f8"), ("rpdo_late", "u1")]),
+                 ("torque_y", "<i2"), ("sync_period_s", "<f8"), ("sync_read_ns", "<i8"),
+                 ("sync_to_tpdo_ns", "<i8"), ("rpdo_late", "u1")]),
 }
 
 
@@ -200,7 +193,7 @@ def test_an_outside_subscriber_decodes_the_documented_schema(reference):
     def on_cycles(sample):
         buf = sample.payload.to_bytes()
         magic, version, role, _, n, first = struct.unpack_from(DOC_HEADER, buf)
-        assert magic == b"HILT" and version == 1
+        assert magic == b"HILT" and version == 3
         assert len(buf) == struct.calcsize(DOC_HEADER) + n * DOC_ROWS[role].itemsize
         rows = np.frombuffer(buf, DOC_ROWS[role], count=n, offset=struct.calcsize(DOC_HEADER))
         assert rows["seq"][0] == first
@@ -208,13 +201,13 @@ def test_an_outside_subscriber_decodes_the_documented_schema(reference):
 
     with zenoh.open(outside_config("router", port, listen=True)) as hub, \
             zenoh.open(outside_config("client", port)) as outside, \
-            tm.session("client", [f"tcp/127.0.0.1:{port}"]) as bench:
+            loopback_session("client", [f"tcp/127.0.0.1:{port}"]) as bench:
         subs = [outside.declare_subscriber(f"hil/{run_id}/*/cycles", on_cycles),
                 outside.declare_subscriber(f"hil/{run_id}/events", lambda s: events.append(json.loads(s.payload.to_bytes()))),
                 outside.liveliness().declare_subscriber(f"hil/{run_id}/alive/*",
                                                         lambda s: alive.append((str(s.key_expr), s.kind)), history=True)]
-        pc = tm.Publisher(bench, run_id, "controller", batch=50)
-        pp = tm.Publisher(bench, run_id, "plant", batch=50)
+        pc = Publisher(bench, run_id, "controller", batch=50)
+        pp = Publisher(bench, run_id, "plant", batch=50)
         pc.serve_info({"controller": "dcarc", "contour": "circle", "period": 0.0002})
         assert wait_until(lambda: len(alive) >= 2, 5)
         time.sleep(0.2)  # subscriptions propagate
@@ -263,33 +256,40 @@ class StalledPut:
 def test_push_never_blocks_and_counts_drops(endpoint, reference):
     _, _, c, _ = reference
     rows = c.tolist()
-    with tm.session("router", [endpoint]) as hub, tm.session("client", [endpoint]) as s:
-        pub = tm.Publisher(s, "stall", "controller", batch=50, max_pending=8)
-        real = pub._pub
-        pub._pub = StalledPut(0.05)
+    with loopback_session("router", [endpoint]) as hub, loopback_session("client", [endpoint]) as s:
+        stalled = StalledPut(0.05)
+        pub = Publisher(s, "stall", "controller", batch=50, max_pending=8, sink=stalled)
+        took = np.empty(10_000)
         t0 = time.perf_counter()
         for i in range(10_000):
+            t = time.perf_counter()
             pub.push(rows[i])
+            took[i] = time.perf_counter() - t
         elapsed = time.perf_counter() - t0
-        assert elapsed < 1.0, f"10,000 pushes took {elapsed:.3f} s with the sender stalled"
+        # A push that waited for the stalled sender would wait 50 ms for each of the ~190 batches
+        # beyond the queue's 8: 9.5 s in all. Allowed: 2 s in all and 1 ms at p99, for a loaded VM.
+        p99 = float(np.percentile(took, 99))
+        assert elapsed < 2.0 and p99 < 1e-3, f"10,000 pushes took {elapsed:.2f} s, p99 {p99 * 1e3:.2f} ms"
+        longest = float(took.max())
         assert pub.dropped_samples > 0 and pub.dropped_samples % 50 == 0
         assert pub.pushed_samples == 10_000
-        print(f"\nstalled sender: 10,000 pushes in {elapsed * 1e3:.1f} ms, dropped {pub.dropped_samples} samples")
-        pub._queue.queue.clear()  # let close() finish without waiting out the stalled puts
-        pub._pub = real
+        print(f"\nstalled sender: 10,000 pushes in {elapsed * 1e3:.1f} ms (longest {longest * 1e6:.0f} µs), "
+              f"dropped {pub.dropped_samples} samples")
         pub.close(timeout=1.0)
+        assert stalled.calls > 0 and pub.stats()["sent_samples"] + pub.dropped_samples <= 10_000
         del hub
 
 
 def test_push_cost(endpoint, reference):
-    """push() cost over 20,000 calls with a live sender; only a very loose bound (p50 < 200 µs)
-    is asserted because CI machines are noisy; the figures are printed."""
+    """push() cost over 20,000 calls with a live sender. The documented median is 1-2 µs; the
+    bound is 10 µs, 5x that for a noisy shared VM. A push that published in the caller's thread
+    (a zenoh put costs 15-50 µs at 5 kHz here, shared/notes/zenoh.md) fails it."""
     _, _, c, _ = reference
     rows = c.tolist() * 2
-    with tm.session("router", [endpoint]) as hub, tm.session("client", [endpoint]) as s:
+    with loopback_session("router", [endpoint]) as hub, loopback_session("client", [endpoint]) as s:
         received = [0]
         sub = hub.declare_subscriber("hil/cost/**", lambda smp: received.__setitem__(0, received[0] + 1))
-        pub = tm.Publisher(s, "cost", "controller", batch=50, max_pending=1024)
+        pub = Publisher(s, "cost", "controller", batch=50, max_pending=1024)
         time.sleep(0.2)
         ns = np.empty(20_000, np.int64)
         clock = time.perf_counter_ns
@@ -304,7 +304,7 @@ def test_push_cost(endpoint, reference):
     p50, p99, mx = np.percentile(ns, 50) / 1e3, np.percentile(ns, 99) / 1e3, ns.max() / 1e3
     print(f"\npush(): median {p50:.2f} µs, p99 {p99:.2f} µs, max {mx:.1f} µs over 20,000 calls; "
           f"dropped {pub.dropped_samples}")
-    assert p50 < 200
+    assert p50 < 10.0
 
 
 # -- the logger, in process ------------------------------------------------------------------
@@ -325,17 +325,21 @@ class DropOne:
 
 
 def _logged_run(tmp_path, endpoint, cfg, c, p, drop_batch=None):
-    from hil.logger import Logger
+    """c, p through two Publishers into a Logger; `drop_batch`: the controller's n-th batch is
+    lost on its way (a DropOne sink), which the logger must count from the sequence numbers."""
+    from hil.telemetry.logger import Logger
 
     out = tmp_path / "run"
     logger = Logger("e2e", out, cfg.to_dict(), listen=[endpoint]).start()
     try:
-        with tm.session("client", [endpoint]) as s:
-            pc = tm.Publisher(s, "e2e", "controller", batch=50, max_pending=512)
-            pp = tm.Publisher(s, "e2e", "plant", batch=50, max_pending=512)
+        with loopback_session("client", [endpoint]) as s:
+            sink = None
             if drop_batch:
-                pc._pub = DropOne(pc._pub, drop_batch)
-            assert wait_until(lambda: logger.stats()["received_batches"] is not None and len(logger._alive) == 2, 5)
+                sink = DropOne(s.declare_publisher(cycles_key("e2e", "controller"),
+                                                   congestion_control=zenoh.CongestionControl.BLOCK), drop_batch)
+            pc = Publisher(s, "e2e", "controller", batch=50, max_pending=512, sink=sink)
+            pp = Publisher(s, "e2e", "plant", batch=50, max_pending=512)
+            assert wait_until(lambda: logger.alive == {"controller", "plant"}, 5)
             time.sleep(0.2)
             t0 = time.perf_counter()
             for i, (rc, rp) in enumerate(zip(c.tolist(), p.tolist())):
@@ -353,7 +357,7 @@ def _logged_run(tmp_path, endpoint, cfg, c, p, drop_batch=None):
             pp.close()
     finally:
         logger.close()
-    from hil.report import write_report
+    from hil.telemetry.report import write_report
 
     indexes = write_report(logger.path, out)
     return out, indexes, reason, elapsed, logger.stats()
@@ -378,7 +382,10 @@ def _close(a, b, path=""):
 
 
 def test_logger_end_to_end(tmp_path, endpoint, reference):
+    from dataclasses import replace
+
     cfg, cycles, c, p = reference
+    cfg = replace(cfg, mode="realtime")  # the samples carry realtime-like SYNC times: judge them
     out, indexes, reason, elapsed, stats = _logged_run(tmp_path, endpoint, cfg, c, p)
     assert "end of run" in reason
     assert (out / "recording.mcap").stat().st_size > 0
@@ -390,12 +397,13 @@ def test_logger_end_to_end(tmp_path, endpoint, reference):
     assert on_disk["lost_samples"] == {"controller": 0, "plant": 0, "total": 0}
     assert on_disk["cycles"] == cycles.size == 10_000
     assert on_disk["timing"]["cycles"] == 10_000 and on_disk["timing"]["period_mean_us"] == pytest.approx(200.0, abs=0.01)
+    assert on_disk["timing"]["valid"] is True and on_disk["outcome"] == "completed"
     assert on_disk["recording"]["complete"] is True
     print(f"\nend to end: 2 x {cycles.size} samples in {elapsed * 1e3:.0f} ms "
           f"({2 * cycles.size / elapsed:.0f} samples/s incl. pacing); logger queue high-water "
           f"{stats['queue_high_water']}")
     # the recording alone gives back the same rows
-    from hil.report import read_recording
+    from hil.telemetry.recording import read_recording
 
     rec = read_recording(out / "recording.mcap")
     from hil.record import merge_roles
@@ -420,19 +428,20 @@ def test_logger_counts_a_dropped_batch(tmp_path, endpoint, reference):
 
 @needs_ss
 def test_killed_logger_leaves_a_readable_recording(tmp_path, reference):
-    from hil.report import read_recording, write_report
+    from hil.telemetry.recording import read_recording
+    from hil.telemetry.report import write_report
 
     cfg, _, c, p = reference
     port = free_port()
     run_id = f"kill{random.randint(0, 10**6)}"
-    unix_ep = tm.unix_endpoint(run_id)
-    sock_path = tm.unix_socket_path(unix_ep)
+    unix_ep = unix_endpoint(run_id)
+    sock_path = unix_socket_path(unix_ep)
     assert sock_path.startswith("/tmp/hil-")
     config_path = tmp_path / "config.json"
     config_path.write_text(cfg.to_json())
     out = tmp_path / "run"
     env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen([sys.executable, "-m", "hil.logger", "--run", run_id, "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "hil.telemetry.logger", "--run", run_id, "--out", str(out),
                              "--listen", f"tcp/127.0.0.1:{port}", unix_ep, "--config", str(config_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
                             start_new_session=True)
@@ -442,9 +451,9 @@ def test_killed_logger_leaves_a_readable_recording(tmp_path, reference):
         reader.start()
         reader.join(30)
         assert ready and json.loads(ready[0])["event"] == "ready", (ready, proc.poll())
-        with tm.session("client", [unix_ep]) as s:
-            pc = tm.Publisher(s, run_id, "controller")
-            pp = tm.Publisher(s, run_id, "plant")
+        with loopback_session("client", [unix_ep]) as s:
+            pc = Publisher(s, run_id, "controller")
+            pp = Publisher(s, run_id, "plant")
             time.sleep(0.3)
             t_end = time.monotonic() + 1.0
             i = 0
@@ -460,7 +469,14 @@ def test_killed_logger_leaves_a_readable_recording(tmp_path, reference):
             bad = nonlocal_sockets([os.getpid(), proc.pid])
             lines = ss_lines([os.getpid(), proc.pid])
             assert lines and not bad, bad
-            time.sleep(0.6)  # more than the logger's flush period
+            # wait until the file holds every sample (the logger flushes every 0.25 s), then kill
+            def on_disk():
+                try:
+                    r = read_recording(out / "recording.mcap")
+                except Exception:
+                    return False
+                return r.rows["controller"].size == i and r.rows["plant"].size == i
+            assert wait_until(on_disk, 20, step=0.1), "the logger did not flush everything in 20 s"
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
             pc.close()
@@ -471,14 +487,13 @@ def test_killed_logger_leaves_a_readable_recording(tmp_path, reference):
             proc.wait(10)
         proc.stdout.close()
         proc.stderr.close()
-        tm.remove_unix_socket(unix_ep)  # a SIGKILLed router leaves its socket and .lock
+        remove_unix_socket(unix_ep)  # a SIGKILLed router leaves its socket and .lock
     assert not os.path.exists(sock_path) and not os.path.exists(sock_path + ".lock")
     assert proc.returncode == -signal.SIGKILL
     rec = read_recording(out / "recording.mcap")
     assert not rec.complete
     n_c, n_p = rec.rows["controller"].size, rec.rows["plant"].size
-    assert 0 < n_c <= i and 0 < n_p <= i
-    assert n_c >= i - 2000  # at most ~0.25 s of samples was still unflushed at the kill
+    assert n_c == i and n_p == i  # what was on disk before the kill is all still readable
     idx = write_report(out / "recording.mcap", tmp_path / "report")
     assert idx["cycles"] == min(n_c, n_p) and idx["recording"]["complete"] is False
     print(f"\nkilled logger: pushed {i} per role, recovered {n_c} controller / {n_p} plant samples")
@@ -487,11 +502,11 @@ def test_killed_logger_leaves_a_readable_recording(tmp_path, reference):
 # -- the monitor ------------------------------------------------------------------------------
 
 def synthetic_state():
-    from hil.monitor import MonitorState
+    from hil.telemetry.monitor import MonitorState
 
     st = MonitorState("r1")
     st.info = {"controller": "arc", "contour": "ellipse", "set": 2, "period": 0.0002}
-    rows = np.zeros(1000, tm.TELEMETRY_DTYPES["controller"])
+    rows = np.zeros(1000, TELEMETRY_DTYPES["controller"])
     rows["seq"] = np.arange(1000)
     rows["t"] = rows["seq"] * 0.0002
     rows["eps_c"] = 2e-6
@@ -511,7 +526,7 @@ def synthetic_state():
 def test_monitor_render_shows_the_figures():
     from rich.console import Console
 
-    from hil.monitor import render
+    from hil.telemetry.monitor import render
 
     st = synthetic_state()
     f = st.figures(now=100.2)
@@ -528,11 +543,11 @@ def test_monitor_render_shows_the_figures():
 
 
 def test_monitor_finds_the_run_and_renders_frames(endpoint, reference):
-    from hil import monitor
+    from hil.telemetry import monitor as monitor
 
     _, _, c, _ = reference
-    with tm.session("router", [endpoint]) as hub, tm.session("client", [endpoint]) as s:
-        pub = tm.Publisher(s, "mon-run", "controller")
+    with loopback_session("router", [endpoint]) as hub, loopback_session("client", [endpoint]) as s:
+        pub = Publisher(s, "mon-run", "controller")
         pub.serve_info({"controller": "dcarc", "contour": "circle", "set": 1})
         time.sleep(0.2)
         assert monitor.discover_run(hub) == "mon-run"
@@ -550,7 +565,7 @@ def test_monitor_finds_the_run_and_renders_frames(endpoint, reference):
         t = threading.Thread(target=feed)
         t.start()
         try:
-            with tm.session("client", [endpoint]) as ms:
+            with loopback_session("client", [endpoint]) as ms:
                 m = monitor.Monitor(ms, "mon-run")
                 assert wait_until(lambda: (m.poll(), m.state.samples["controller"] > 0)[1], 5)
                 assert wait_until(lambda: m.state.alive.get("controller") is True, 5)
@@ -574,7 +589,7 @@ def _start_logger(tmp_path, run_id, port, cfg):
     config_path = tmp_path / "config.json"
     config_path.write_text(cfg.to_json())
     env = dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen([sys.executable, "-m", "hil.logger", "--run", run_id, "--out", str(tmp_path / "run"),
+    proc = subprocess.Popen([sys.executable, "-m", "hil.telemetry.logger", "--run", run_id, "--out", str(tmp_path / "run"),
                              "--listen", f"tcp/127.0.0.1:{port}", "--config", str(config_path), "--timeout", "60"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
                             start_new_session=True)
@@ -603,9 +618,9 @@ def test_logger_process_ends_after_the_end_events(tmp_path, reference):
     port = free_port()
     proc, lines = _start_logger(tmp_path, "proc-end", port, cfg)
     try:
-        with tm.session("client", [f"tcp/127.0.0.1:{port}"]) as s:
-            pc = tm.Publisher(s, "proc-end", "controller")
-            pp = tm.Publisher(s, "proc-end", "plant")
+        with loopback_session("client", [f"tcp/127.0.0.1:{port}"]) as s:
+            pc = Publisher(s, "proc-end", "controller")
+            pp = Publisher(s, "proc-end", "plant")
             time.sleep(0.3)
             for i, (rc, rp) in enumerate(zip(c[:2000].tolist(), p[:2000].tolist())):
                 pc.push(rc)
@@ -631,14 +646,14 @@ def test_logger_process_ends_after_the_end_events(tmp_path, reference):
 
 
 def test_logger_process_stops_cleanly_on_sigterm(tmp_path, reference):
-    from hil.report import read_recording
+    from hil.telemetry.recording import read_recording
 
     cfg, _, c, p = reference
     port = free_port()
     proc, lines = _start_logger(tmp_path, "proc-term", port, cfg)
     try:
-        with tm.session("client", [f"tcp/127.0.0.1:{port}"]) as s:
-            pc = tm.Publisher(s, "proc-term", "controller")
+        with loopback_session("client", [f"tcp/127.0.0.1:{port}"]) as s:
+            pc = Publisher(s, "proc-term", "controller")
             time.sleep(0.3)
             push_rows(pc, c[:500], pace_s=0.002)
             pc.flush()
@@ -656,14 +671,14 @@ def test_logger_process_stops_cleanly_on_sigterm(tmp_path, reference):
 
 def test_a_dead_publisher_ends_the_recording(tmp_path, endpoint, reference):
     """A role whose liveliness token goes without an end event (it died) ends the run."""
-    from hil.logger import Logger
+    from hil.telemetry.logger import Logger
 
     _, _, c, _ = reference
     logger = Logger("dead", tmp_path / "run", {"contour": "circle", "period": 0.0002}, listen=[endpoint]).start()
     try:
-        with tm.session("client", [endpoint]) as s:
-            pc = tm.Publisher(s, "dead", "controller")
-            assert wait_until(lambda: "controller" in logger._alive, 5)
+        with loopback_session("client", [endpoint]) as s:
+            pc = Publisher(s, "dead", "controller")
+            assert wait_until(lambda: "controller" in logger.alive, 5)
             push_rows(pc, c[:200])
             pc.flush()
             pc.close()  # token gone, no end event
@@ -674,21 +689,70 @@ def test_a_dead_publisher_ends_the_recording(tmp_path, endpoint, reference):
 
 
 def test_reader_tolerates_a_file_cut_anywhere(tmp_path, endpoint, reference):
-    from hil.report import read_recording
+    """A recording cut anywhere (a killed logger) reads as a prefix of the whole; the indexes
+    recomputed from it equal those of the same prefix of the cycles. A file cut before the
+    bench's channels were written is no recording of ours, and says so."""
+    from hil.errors import RecordingError
+    from hil.telemetry.recording import read_recording
+    from hil.telemetry.report import write_report
 
-    cfg, _, c, p = reference
+    cfg, cycles, c, p = reference
     out, _, _, _, _ = _logged_run(tmp_path, endpoint, cfg, c[:2000], p[:2000])
     data = (out / "recording.mcap").read_bytes()
     full = read_recording(out / "recording.mcap")
     assert full.complete and full.rows["controller"].size == 2000
-    counts = []
+    counts, refused, compared = [], 0, 0
     for cut in [0, 5, 8, 40, 300] + list(np.linspace(400, len(data) - 1, 15).astype(int)):
         path = tmp_path / f"cut{cut}.mcap"
         path.write_bytes(data[:cut])
-        rec = read_recording(path)  # never raises
+        try:
+            rec = read_recording(path)
+        except RecordingError as exc:
+            assert "not an MCAP file" in str(exc) or "not a recording of this bench" in str(exc)
+            assert not counts, f"cut at {cut} refused after a shorter cut was read"
+            refused += 1
+            continue
         assert not rec.complete
         counts.append(rec.rows["controller"].size)
         # what it returns is a prefix of the full recording
         n = rec.rows["controller"].size
         assert np.array_equal(rec.rows["controller"], full.rows["controller"][:n])
+        n_cycles = min(n, rec.rows["plant"].size)
+        if n_cycles >= 100:
+            idx = write_report(path, tmp_path / f"report{cut}")
+            want = compute_indexes(cycles[:n_cycles], cfg.contour, cfg.to_dict())
+            assert idx["cycles"] == n_cycles
+            for key in ("ec_rms_um", "ec_max_um", "true_ec_rms_um", "true_ec_max_um"):
+                assert idx[key] == pytest.approx(want[key], rel=1e-9), (cut, key)
+            assert idx["u_rms_V"] == pytest.approx(want["u_rms_V"], rel=1e-9)
+            compared += 1
     assert counts == sorted(counts) and counts[-1] > 0
+    assert refused >= 2 and compared >= 5, (refused, compared)
+
+
+def test_report_refuses_what_is_not_a_recording_and_writes_nothing(tmp_path, endpoint, capsys):
+    from mcap.writer import Writer
+
+    from hil.cli import main
+    from hil.telemetry.logger import Logger
+
+    text = tmp_path / "passwd"
+    text.write_text("root:x:0:0:root:/root:/bin/bash\n")
+    foreign = tmp_path / "foreign.mcap"
+    with open(foreign, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        ch = w.register_channel("/tf", "json", sid)
+        w.add_message(ch, log_time=1, data=b"{}", publish_time=1)
+        w.finish()
+    empty_dir = tmp_path / "empty"
+    Logger("nothing", empty_dir, {"contour": "circle"}, listen=[endpoint]).start().close()
+    empty = empty_dir / "recording.mcap"
+    for path, why in ((text, "not an MCAP file"), (foreign, "not a recording of this bench"),
+                      (empty, "holds no complete cycle")):
+        before = sorted(p.name for p in path.parent.iterdir())
+        rc = main(["report", str(path)])
+        err = capsys.readouterr().err
+        assert rc == 2 and why in err and str(path) in err, err
+        assert sorted(p.name for p in path.parent.iterdir()) == before  # nothing written

@@ -1,4 +1,4 @@
-"""Host-side tests of hil/vcan.py (the `hil vcan-test` runner). No VM is booted: a fake `vng`
+"""Host-side tests of hil/ci/vcan_runner.py (the `hil vcan-test` runner). No VM is booted: a fake `vng`
 script stands in for virtme-ng, and every `ip`/`modprobe` call goes through a mock."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from hil import vcan
+from hil.ci import vcan_runner as vcan
 
 JUNIT = """<?xml version="1.0" encoding="utf-8"?>
 <testsuites><testsuite name="pytest" errors="{e}" failures="{f}" skipped="{s}" tests="{t}"
@@ -238,7 +238,7 @@ def paths(monkeypatch):
 
 def test_existing_vcan0_runs_natively(monkeypatch, paths, tmp_path):
     ip = FakeIp(exists=True, up=True, mtu=72)
-    monkeypatch.setattr(vcan, "_run_cmd", ip)
+    monkeypatch.setattr(vcan, "run_host_command", ip)
     assert vcan.run(_parser().parse_args(["--keep-dir", str(tmp_path)])) == 0
     assert paths == ["native"]
     assert not any(c[0] == "modprobe" or "delete" in c for c in ip.calls)
@@ -246,7 +246,7 @@ def test_existing_vcan0_runs_natively(monkeypatch, paths, tmp_path):
 
 def test_existing_vcan0_is_set_to_fd_mtu(monkeypatch, paths, tmp_path):
     ip = FakeIp(exists=True, up=True, mtu=16)
-    monkeypatch.setattr(vcan, "_run_cmd", ip)
+    monkeypatch.setattr(vcan, "run_host_command", ip)
     assert vcan.run(_parser().parse_args(["--keep-dir", str(tmp_path)])) == 0
     assert paths == ["native"]
     assert ["ip", "link", "set", "vcan0", "mtu", "72"] in ip.calls
@@ -255,7 +255,7 @@ def test_existing_vcan0_is_set_to_fd_mtu(monkeypatch, paths, tmp_path):
 
 def test_vcan0_created_natively_is_deleted_afterwards(monkeypatch, paths, tmp_path):
     ip = FakeIp(exists=False, modprobe_ok=True)
-    monkeypatch.setattr(vcan, "_run_cmd", ip)
+    monkeypatch.setattr(vcan, "run_host_command", ip)
     assert vcan.run(_parser().parse_args(["--keep-dir", str(tmp_path)])) == 0
     assert paths == ["native"]
     assert ["ip", "link", "add", "dev", "vcan0", "type", "vcan"] in ip.calls
@@ -264,14 +264,14 @@ def test_vcan0_created_natively_is_deleted_afterwards(monkeypatch, paths, tmp_pa
 
 def test_no_can_in_host_kernel_boots_vm(monkeypatch, paths, tmp_path):
     ip = FakeIp(exists=False, modprobe_ok=False)
-    monkeypatch.setattr(vcan, "_run_cmd", ip)
+    monkeypatch.setattr(vcan, "run_host_command", ip)
     assert vcan.run(_parser().parse_args(["--keep-dir", str(tmp_path)])) == 0
     assert paths == ["vm"]
     assert not any("add" in c for c in ip.calls)
 
 
 def test_no_native_flag_forces_vm(monkeypatch, paths, tmp_path):
-    monkeypatch.setattr(vcan, "_run_cmd", FakeIp(exists=True))
+    monkeypatch.setattr(vcan, "run_host_command", FakeIp(exists=True))
     assert vcan.run(_parser().parse_args(["--no-native", "--keep-dir", str(tmp_path)])) == 0
     assert paths == ["vm"]
 

@@ -4,8 +4,10 @@ A registry by name, so the CLI and every role pick a law with the same string.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable
+
+from hil.errors import ConfigError
 
 from .arc import AdaptiveState, arc_step
 from .dcarc import dcarc_step
@@ -32,14 +34,17 @@ LAWS = {
 }
 
 
-def get_law(name: str, gain_scale: float = 1.0) -> Law:
-    """The law by name; `gain_scale` != 1 rescales its bandwidth (see gains.rescaled)."""
+def get_law(name: str, gain_scale: float = 1.0, gains=None) -> Law:
+    """The law by name; `gains` (the law's gains dataclass) replaces the paper's; `gain_scale`
+    != 1 rescales the bandwidth (see gains.rescaled)."""
     try:
         law = LAWS[name]
     except KeyError:
-        raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(LAWS)}") from None
+        raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(LAWS)}") from None
+    if gains is not None:
+        if type(gains) is not type(law.gains):
+            raise ConfigError(f"gains of type {type(gains).__name__} do not fit {name} ({type(law.gains).__name__})")
+        law = replace(law, gains=gains)
     if gain_scale != 1.0:
-        from dataclasses import replace
-
         law = replace(law, gains=rescaled(law.gains, gain_scale))
     return law

@@ -1,7 +1,7 @@
 """The paper's controller parameters, Section VI.C (C1-C3) and bounds (38)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 # theta = [M1, M2, B1, B2, A1, A2, dn1, dn2]  (P3); M in V s^2/m, B in V s/m, A and dn in V.
 THETA_NAMES = ("M_x", "M_y", "B_x", "B_y", "A_x", "A_y", "dn_x", "dn_y")
@@ -49,7 +49,6 @@ def rescaled(gains, r: float):
     Kd r. ARC/DCARC: s = eps' + Lambda eps with Lambda r, Ks r (so Ks Lambda ~ r^2), K_eps r^2;
     Ka and the adaptation rates Gamma are left as they are.
     """
-    from dataclasses import replace
 
     if r == 1.0:
         return gains

@@ -7,20 +7,22 @@ import shutil
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from hil.can.decode import decode_capture
 from hil.cli import main
 from hil.config import RunConfig
-from hil.decode import decode_capture
-from hil.record import load_cycles
-from hil.reference import run_reference
+from hil.experiments.reference import run_reference
+from hil.record import load_cycles, load_record
 
 pytestmark = pytest.mark.vcan
 
 CYCLES = 2200  # at least 2,000 cycles of lockstep
 DURATION = CYCLES * 0.0002
+DATA = Path(__file__).resolve().parents[1] / "data"
 
 
 def _need(tool):
@@ -70,7 +72,7 @@ def test_full_sequence_over_vcan_equals_the_reference(tmp_path, reference):
     finally:
         log = dump.stop()
     assert rc == 0
-    got = load_cycles(tmp_path / "run" / "cycles.npz")
+    got = load_cycles(tmp_path / "run" / "cycles.rec")
     assert got.size == CYCLES
     for field in ("enc_x", "enc_y", "cmd_x", "cmd_y", "x", "y"):
         np.testing.assert_array_equal(got[field], reference[field], err_msg=field)
@@ -79,7 +81,34 @@ def test_full_sequence_over_vcan_equals_the_reference(tmp_path, reference):
     assert rows.size == CYCLES + 1  # the shutdown adds one SYNC
     for field in ("enc_x", "enc_y", "cmd_x", "cmd_y"):
         np.testing.assert_array_equal(rows[field][:CYCLES], got[field], err_msg=field)
-    assert other["nmt"] >= 2 and other["sdo"] > 40  # boot (reset, start) and shutdown (stop), SDO setup
+    assert other["sdo"] > 40  # the SDO configuration of the boot
+    # NMT in order: reset communication and start before the first SYNC, stop after the last
+    import can
+
+    frames = sorted(can.LogReader(str(log)), key=lambda m: m.timestamp)
+    syncs = [i for i, m in enumerate(frames) if m.arbitration_id == 0x080]
+    nmt = [(i, bytes(m.data).hex()) for i, m in enumerate(frames) if m.arbitration_id == 0x000]
+    before = [d for i, d in nmt if i < syncs[0]]
+    after = [d for i, d in nmt if i > syncs[-1]]
+    assert before[:1] == ["8201"] and before[-1:] == ["0101"], nmt
+    assert after == ["0201"], nmt  # NMT stop, node 1: the shutdown reached the bus
+    master_hb = [i for i, m in enumerate(frames) if m.arbitration_id == 0x77F]
+    assert master_hb and master_hb[0] < syncs[0] and master_hb[-1] < nmt[-1][0]  # started at boot, stopped
+
+
+def test_set_3_over_vcan_equals_the_reference_through_the_disturbance(tmp_path):
+    """Classical CAN at 1 ms for 5 s: set 3's disturbance switches on (1.86 s) and off (4.86 s)."""
+    out = tmp_path / "run"
+    rc = main(["run", "--bus", "socketcan:vcan0", "--profile", "classical", "--period", "0.001",
+               "--controller", "arc", "--contour", "ellipse", "--set", "3", "--duration", "5.0",
+               "--out", str(out)])
+    assert rc == 0
+    got = load_cycles(out / "cycles.rec")
+    ref = run_reference(RunConfig(controller="arc", contour="ellipse", set=3, duration=5.0, period=0.001))
+    assert got.size == ref.size == 5000
+    assert (ref["d_y"] != 0).any() and ref["d_y"][0] == ref["d_y"][-1] == 0
+    for field in ("enc_x", "enc_y", "cmd_x", "cmd_y", "x", "y", "d_y"):
+        np.testing.assert_array_equal(got[field], ref[field], err_msg=field)
 
 
 def test_the_plant_survives_injected_frames(tmp_path, reference):
@@ -111,7 +140,7 @@ def test_the_plant_survives_injected_frames(tmp_path, reference):
     finally:
         log = dump.stop()
     assert rc == 0 and len(injected) == 3
-    got = load_cycles(tmp_path / "run" / "cycles.npz")
+    got = load_cycles(tmp_path / "run" / "cycles.rec")
     for field in ("enc_x", "enc_y", "cmd_x", "cmd_y"):
         np.testing.assert_array_equal(got[field], reference[field], err_msg=field)  # unaffected
     plant_log = (tmp_path / "run" / "plant.log").read_text()
@@ -124,16 +153,52 @@ def test_the_plant_survives_injected_frames(tmp_path, reference):
 
 
 def test_kernel_receive_timestamps_give_the_plant_side_sync_period(tmp_path):
+    """The plant's SYNC period comes from the kernel's receive timestamps (SO_TIMESTAMPNS), taken
+    when the frame enters the plant's socket, not when the plant gets round to reading it. So
+    each period equals the controller's own interval between the two sends to within the
+    kernel's path, microseconds, while the plant's wake-ups under software emulation are late by
+    1-3 ms: a user-space timestamp would miss this check by far."""
     out = tmp_path / "run"
-    # 10 ms: a cycle's round trip under software emulation is 1-3 ms, so the loop keeps its period
-    assert run_over_vcan(out, extra=["--mode", "realtime", "--period", "0.01"], duration=2.0) == 0
-    plant = np.load(out / "plant.npy")
-    periods = plant["sync_period_s"][1:]
-    assert periods.size > 100
-    assert np.all(periods > 0)  # SO_TIMESTAMPNS receive times are monotonic here
-    # The median period is the nominal one within 10 % (the emulated guest wakes late now and
-    # then, but not in most cycles); every period is below 1 s (no stale or future timestamps).
-    assert abs(np.median(periods) - 0.01) < 0.001, np.median(periods)
-    assert periods.max() < 1.0
+    # 10 ms: a cycle's round trip under software emulation is 1-3 ms, so the loop keeps its period.
+    # The paper's gains are for 0.2 ms (at 10 ms the envelope stops the run at cycle 4), so PID
+    # runs with the gains `hil tune --controller pid --period 0.01` designed; the envelope is wide
+    # (a 10 ms loop lags the contour by millimetres) and the communication-loss limit long: the
+    # emulated guest stalls for hundreds of ms on a busy host (2026-12-16: 26 cycles in a row
+    # without a fresh TPDO), and this test is about timestamps, not about the loop.
+    drives = tmp_path / "drives.toml"
+    drives.write_text('version = 1\npreset = "bench"\n[envelope]\nstale_cycles = 1000\n'
+                      'following_error_m = 0.5\ncontour_error_m = 0.5\n')
+    rc = run_over_vcan(out, extra=["--mode", "realtime", "--period", "0.01", "--drives", str(drives),
+                                   "--controller", "pid", "--gains", str(DATA / "gains-pid-10ms.toml")],
+                       duration=2.0)
+    # 4, 5: a protective or fault stop all the same; the records up to it are what this test checks
+    assert rc in (0, 4, 5)
+    plant = load_record(out / "plant.rec")
+    ctrl = load_record(out / "controller.rec")
+    assert plant.size > 100
+    # join on the cycle index: the plant's period at k is the interval between SYNC k-1 and k
+    k = np.intersect1d(plant["k"][1:], ctrl["k"][1:])
+    ip = np.searchsorted(plant["k"], k)
+    p_period = plant["sync_period_s"][ip]
+    # the same periods from the times the plant read each SYNC (user space): what a user-space
+    # timestamp would give
+    read = plant["sync_read_ns"].astype(np.int64)
+    u_period = p_period + (read[ip] - read[ip - 1]) / 1e9
+    c_send = ctrl["sync_ns"].astype(np.int64)
+    c_period = (c_send[np.searchsorted(ctrl["k"], k)] - c_send[np.searchsorted(ctrl["k"], k - 1)]) / 1e9
+    consecutive = np.isin(k - 1, plant["k"])
+    diff_us = np.abs(p_period - c_period)[consecutive] * 1e6
+    user_us = np.abs(u_period - c_period)[consecutive] * 1e6
+    assert diff_us.size > 100
+    # The medians are checked, not the tails: under TCG the guest's vCPU is descheduled for
+    # milliseconds between the controller's timestamp and its send in 10-20 % of the cycles
+    # (seen: p90 4.3 ms), and even the median of that gap varies with the host's load
+    # (2026-12-16: 181 µs on a busy host, under 100 µs on a quiet one). The plant's reads are late
+    # by milliseconds, differently each cycle: the user-space periods missed the controller's by
+    # 15.2 ms at the median in that same run. So: within a tenth of the period, and 5 times closer
+    # than the user-space times.
+    assert np.median(diff_us) < 1000, np.median(diff_us)
+    assert np.median(diff_us) < 0.2 * np.median(user_us), (np.median(diff_us), np.median(user_us))
+    assert np.all(p_period[consecutive] > 0)
     idx = json.loads((out / "indexes.json").read_text())
     assert idx["cycles"] > 0

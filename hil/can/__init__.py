@@ -1,0 +1,1 @@
+"""The CAN side: buses and transports, namespaces, the CANopen schedule and codecs, bus load, decoding."""

@@ -1,0 +1,1 @@
+"""CI helpers: the vcan test runner (natively or in a virtme-ng VM)."""

@@ -1,0 +1,31 @@
+"""The frame of every command (`hil ...` and each `python -m hil...` module).
+
+A `HilError` is something the user can act on: it is printed as one line and the exit code is 2.
+Ctrl-C exits 130. Anything else is a bug: Python prints its traceback and exits 1.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable
+
+from hil.errors import HilError
+
+
+def call(prog: str, func: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    try:
+        return func(args)
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except HilError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def module_main(prog: str, description: str, add_arguments: Callable, run: Callable,
+                argv: list[str] | None = None) -> int:
+    """`main()` of a module that has `add_arguments(parser)` and `run(args)`."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    add_arguments(parser)
+    return call(prog, run, parser.parse_args(argv))

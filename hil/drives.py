@@ -1,0 +1,302 @@
+"""Drive descriptions: what the master must know about each axis's drive, and the units chain.
+
+The law computes volts (the paper's plant input u, with its ±10 V saturation). A CiA 402 drive in
+cyclic synchronous torque mode takes target torque 0x6071 as an INTEGER16 in per-thousand (‰) of
+its rated torque 0x6076 (UNSIGNED32 in mNm; for a linear motor, rated force in mN), limited by max
+torque 0x6072 (‰). Its position actual 0x6064 is in position units set by its factor group
+(0x608F encoder resolution, 0x6091 gear ratio, 0x6092 feed constant). The chain, per axis:
+
+    u [V] --force_constant [N/V]--> F [N] --1000 / rated force [N]--> 0x6071 [‰], rounded,
+          clamped to ±0x6072 and to the INTEGER16 range
+    0x6064 [position units] --position_unit_m--> q [m]
+
+Worked number, the `drive-1ms` preset (force constant 100 N/V, rated force 250 N, max 3000 ‰):
+u = 1.234 V -> F = 123.4 N -> 1000 · 123.4 / 250 = 493.6 ‰ -> 0x6071 = 494; the drive applies
+494 · 250 N / 1000 = 123.5 N, the law's 1.235 V: one step of 0.25 N (2.5 mV) of quantisation.
+A position actual of 12 345 units of 1 µm is q = 12.345 mm.
+
+The bench's simulated drive (plant_fmu) uses the same chain in the other direction, with its own
+description: the master and the drive agree only if their descriptions do, which the master
+checks at boot (`check_drive`).
+
+A description is a preset by name (PRESETS) or a TOML file (version 1), see `load_description`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import tomllib
+
+from hil.errors import ConfigError
+
+DESCRIPTION_VERSION = 1
+U_MAX_V = 10.0  # the law's saturation (paper: ±10 V)
+INT16_MAX = 32767
+CIA402_SERVO_DEVICE_TYPE = 0x00020192  # 0x1000: CiA 402 (0x0192), servo drive (0x0002)
+CST_MODE = 10  # 0x6060: cyclic synchronous torque; 0x6502 bit 9 says the drive supports it
+CST_SUPPORTED_BIT = 1 << (CST_MODE - 1)
+
+
+@dataclass(frozen=True)
+class FactorGroup:
+    """CiA 402 factor group: one position unit is feed / (increments · gear) of the encoder's
+    motion. Kept as the drive's raw values, to check them against the drive at boot."""
+
+    encoder_increments: int = 1   # 0x608F:1
+    motor_revolutions: int = 1    # 0x608F:2
+    gear_motor_revolutions: int = 1  # 0x6091:1
+    gear_shaft_revolutions: int = 1  # 0x6091:2
+    feed: int = 1                 # 0x6092:1
+    feed_shaft_revolutions: int = 1  # 0x6092:2
+
+    def objects(self) -> dict[tuple[int, int], int]:
+        return {(0x608F, 1): self.encoder_increments, (0x608F, 2): self.motor_revolutions,
+                (0x6091, 1): self.gear_motor_revolutions, (0x6091, 2): self.gear_shaft_revolutions,
+                (0x6092, 1): self.feed, (0x6092, 2): self.feed_shaft_revolutions}
+
+
+@dataclass(frozen=True)
+class AxisDrive:
+    """One axis's drive: the units chain and what to check and set at boot."""
+
+    force_constant_N_per_V: float = 100.0   # the paper's plant input gain (the FMU's force_constant)
+    rated_force_N: float = 1e6 / INT16_MAX  # 0x6076 (mN on the wire); the bench preset: ±32767 = ±10 V
+    max_torque_permille: int = INT16_MAX    # 0x6072
+    torque_offset_permille: int = 0         # 0x60B2, added by the drive in CST
+    position_unit_m: float = 0.5e-6         # one unit of 0x6064
+    factor_group: FactorGroup | None = None
+    min_cycle_s: float = 0.0                # the drive's shortest SYNC period (0x1006)
+    # the drive's own protections, set at boot where it has them
+    rpdo_deadline_cycles: int = 0           # 0x1400:05 event timer as a deadline, in periods (0: off)
+    sync_window_fraction: float = 0.0       # 0x1007 as a share of the period (0: off)
+    abort_option: int = 1                   # 0x6007 on a communication error: 1 fault (the EDS default)
+
+    @property
+    def code_per_volt(self) -> float:
+        return 1000.0 * self.force_constant_N_per_V / self.rated_force_N
+
+    @property
+    def max_code(self) -> int:
+        return min(INT16_MAX, self.max_torque_permille)
+
+    def volts_to_code(self, u: float) -> int:
+        """The law's volts -> 0x6071 [‰]: saturate at ±10 V, round, clamp to ±0x6072."""
+        u = float(u)
+        if u != u:  # NaN: command nothing rather than something arbitrary
+            raise ValueError("target voltage is NaN")
+        u = min(U_MAX_V, max(-U_MAX_V, u))
+        c = round(u * self.code_per_volt)
+        return int(min(self.max_code, max(-self.max_code, c)))
+
+    def code_to_volts(self, c: int) -> float:
+        """0x6071 [‰] -> the law's volts (what the drive applies, in the law's unit)."""
+        return int(c) / self.code_per_volt
+
+    def code_to_force(self, c: int) -> float:
+        """0x6071 [‰] (+ 0x60B2) -> force [N], as the drive applies it."""
+        return (int(c) + self.torque_offset_permille) * self.rated_force_N / 1000.0
+
+    @property
+    def rated_force_mN(self) -> int:
+        return int(round(self.rated_force_N * 1000.0))
+
+    def objects(self) -> dict[tuple[int, int], int]:
+        """The objects (index, sub) the master reads at boot and compares (per axis, before the
+        +0x800 offset of a two-axis node)."""
+        out = {(0x6076, 0): self.rated_force_mN, (0x6072, 0): self.max_torque_permille,
+               (0x60B2, 0): self.torque_offset_permille}
+        if self.factor_group is not None:
+            out.update(self.factor_group.objects())
+        return out
+
+
+@dataclass(frozen=True)
+class DriveDescription:
+    """The drives of a gantry: one AxisDrive per axis (x, y), where each axis's node sits (its
+    node ID and, with one bus per axis, its CAN channel), and the master's limits."""
+
+    name: str = "bench"
+    x: AxisDrive = field(default_factory=AxisDrive)
+    y: AxisDrive = field(default_factory=AxisDrive)
+    nodes: tuple[int, ...] | None = None        # None: the profile's default node IDs
+    channels: tuple[str, ...] | None = None     # one bus per axis: the x and y channels
+    envelope: dict[str, Any] = field(default_factory=dict)  # EnvelopeLimits' fields
+    what: str = ""
+
+    @property
+    def axes(self) -> tuple[AxisDrive, AxisDrive]:
+        return (self.x, self.y)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DriveDescription":
+        d = dict(d)
+        for axis in ("x", "y"):
+            a = dict(d.get(axis) or {})
+            if a.get("factor_group") is not None:
+                a["factor_group"] = FactorGroup(**a["factor_group"])
+            d[axis] = AxisDrive(**a)
+        for key in ("nodes", "channels"):
+            if d.get(key) is not None:
+                d[key] = tuple(d[key])
+        return cls(**d)
+
+
+def _linear(force_N: float, max_permille: int, unit_m: float, min_cycle_s: float) -> AxisDrive:
+    # a linear motor with a linear scale: one increment per unit, feed 1 unit
+    return AxisDrive(rated_force_N=force_N, max_torque_permille=max_permille, position_unit_m=unit_m,
+                     factor_group=FactorGroup(), min_cycle_s=min_cycle_s, rpdo_deadline_cycles=3,
+                     sync_window_fraction=0.5, abort_option=3)  # 3: quick stop, brake before disabling
+
+
+PRESETS: dict[str, DriveDescription] = {
+    "bench": DriveDescription(
+        "bench", what="the bench's own scale: ±32767 = ±10 V, 0.5 µm counts, 0.2 ms; not a real drive"),
+    # Modelled on public manuals (shared/notes/cia402-real-drives.md): SYNC periods in 1 ms
+    # multiples (Kollmorgen AKD class), rated force of a mid-size linear motor, max torque 300 %.
+    "drive-1ms": DriveDescription(
+        "drive-1ms", x=_linear(250.0, 3000, 1e-6, 1e-3), y=_linear(250.0, 3000, 1e-6, 1e-3),
+        what="a 1 ms-minimum CiA 402 drive: 0x6071 in ‰ of 250 N rated force, max 3000 ‰, 1 µm position "
+             "units, RPDO deadline 3 periods, synchronous window half a period, 0x6007 = quick stop"),
+    # A faster class (AKD2G: down to 250 µs), a finer scale.
+    "drive-250us": DriveDescription(
+        "drive-250us", x=_linear(400.0, 2500, 0.1e-6, 250e-6), y=_linear(400.0, 2500, 0.1e-6, 250e-6),
+        what="a 250 µs CiA 402 drive: ‰ of 400 N rated force, max 2500 ‰, 0.1 µm position units"),
+}
+
+
+FMU_FORCE_CONSTANT = 100.0  # N/V: the gantry FMU's default force_constant parameter
+
+
+def drive_to_fmu_volts(axis: AxisDrive, fmu_force_constant: float = FMU_FORCE_CONSTANT):
+    """The simulated drive's power stage: 0x6071 [‰] (+ 0x60B2) -> force -> the FMU's input volts.
+    One multiply per cycle (the hot path)."""
+    scale = axis.rated_force_N / 1000.0 / fmu_force_constant
+    offset = axis.torque_offset_permille
+
+    def to_volts(code: int) -> float:
+        return (code + offset) * scale
+
+    return to_volts
+
+
+def _number(where: str, key: str, value, positive: bool = True) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where}: {key} = {value!r} is not a number")
+    if positive and value <= 0:
+        raise ConfigError(f"{where}: {key} = {value!r} must be positive")
+    return float(value)
+
+
+_AXIS_KEYS = {f.name for f in AxisDrive.__dataclass_fields__.values()}
+_FG_KEYS = {f.name for f in FactorGroup.__dataclass_fields__.values()}
+
+
+def _axis(where: str, base: AxisDrive, table: dict) -> AxisDrive:
+    unknown = sorted(set(table) - _AXIS_KEYS)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r} (keys: {', '.join(sorted(_AXIS_KEYS))})")
+    values = {}
+    for key, value in table.items():
+        if key == "factor_group":
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.factor_group must be a table")
+            bad = sorted(set(value) - _FG_KEYS)
+            if bad:
+                raise ConfigError(f"{where}.factor_group: unknown key {bad[0]!r} (keys: {', '.join(sorted(_FG_KEYS))})")
+            for k, v in value.items():
+                if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                    raise ConfigError(f"{where}.factor_group: {k} = {v!r} must be a positive whole number")
+            values[key] = FactorGroup(**value)
+        elif key in ("max_torque_permille", "torque_offset_permille", "rpdo_deadline_cycles", "abort_option"):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"{where}: {key} = {value!r} must be a whole number")
+            values[key] = value
+        else:
+            values[key] = _number(where, key, value, positive=key not in ("min_cycle_s", "sync_window_fraction"))
+    a = replace(base, **values)
+    if not 1 <= a.max_torque_permille <= INT16_MAX:
+        raise ConfigError(f"{where}: max_torque_permille = {a.max_torque_permille} is outside 1..{INT16_MAX}")
+    if not 0 <= a.abort_option <= 3:
+        raise ConfigError(f"{where}: abort_option = {a.abort_option} is not 0 (none), 1 (fault), 2 (disable "
+                          "voltage) or 3 (quick stop)")
+    if not 0 <= a.sync_window_fraction <= 1:
+        raise ConfigError(f"{where}: sync_window_fraction = {a.sync_window_fraction} must be in 0..1")
+    return a
+
+
+def load_description(spec: str | Path | dict | None) -> DriveDescription:
+    """A preset by name, a TOML file, or its parsed table. A file::
+
+        version = 1
+        preset = "drive-1ms"          # optional: start from a preset
+        nodes = [1, 2]                # optional
+        channels = ["can0", "can1"]   # optional: one bus per axis
+        [x]                           # AxisDrive's fields, e.g.
+        rated_force_N = 250.0
+        position_unit_m = 1e-6
+        [x.factor_group]
+        encoder_increments = 1
+        [y]
+        ...
+        [envelope]                    # EnvelopeLimits' fields
+        following_error_m = 0.005
+    """
+    if spec is None:
+        return PRESETS["bench"]
+    if isinstance(spec, str) and spec in PRESETS:
+        return PRESETS[spec]
+    if isinstance(spec, dict):
+        return _from_table("drive description", spec)
+    path = Path(spec)
+    if not path.exists():
+        raise ConfigError(f"drive description {str(spec)!r}: neither a preset ({', '.join(PRESETS)}) nor a file")
+    try:
+        table = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read the drive description: {exc}") from None
+    return _from_table(str(path), table)
+
+
+def _from_table(where: str, table: dict) -> DriveDescription:
+    table = dict(table)
+    if table.pop("version", None) != DESCRIPTION_VERSION:
+        raise ConfigError(f"{where}: needs version = {DESCRIPTION_VERSION}")
+    unknown = sorted(set(table) - {"preset", "nodes", "channels", "x", "y", "envelope", "what", "name"})
+    if unknown:
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r} (keys: preset, nodes, channels, x, y, envelope)")
+    preset = table.get("preset", "bench")
+    if preset not in PRESETS:
+        raise ConfigError(f"{where}: preset = {preset!r} is not one of {', '.join(PRESETS)}")
+    base = PRESETS[preset]
+    x = _axis(f"{where}: [x]", base.x, table.get("x", {}))
+    y = _axis(f"{where}: [y]", base.y, table.get("y", {}))
+    nodes = table.get("nodes")
+    if nodes is not None and (not isinstance(nodes, list) or not all(isinstance(n, int) and 1 <= n <= 127 for n in nodes)):
+        raise ConfigError(f"{where}: nodes = {nodes!r} must be a list of node IDs 1..127")
+    channels = table.get("channels")
+    if channels is not None and (not isinstance(channels, list) or len(channels) != 2
+                                 or not all(isinstance(c, str) and c for c in channels)):
+        raise ConfigError(f"{where}: channels = {channels!r} must be two channel names, x's and y's")
+    envelope = table.get("envelope", {})
+    if not isinstance(envelope, dict):
+        raise ConfigError(f"{where}: [envelope] must be a table")
+    return DriveDescription(name=table.get("name", Path(where).stem if where.endswith(".toml") else preset), x=x, y=y,
+                            nodes=tuple(nodes) if nodes else None, channels=tuple(channels) if channels else None,
+                            envelope=dict(envelope), what=table.get("what", base.what))
+
+
+def mismatches(axis_name: str, want: AxisDrive, read: dict[tuple[int, int], int]) -> list[str]:
+    """What the drive's own objects say differently from the description: one line each, naming
+    the object and both values."""
+    out = []
+    for (index, sub), value in want.objects().items():
+        got = read.get((index, sub))
+        if got is not None and got != value:
+            out.append(f"axis {axis_name}: 0x{index:04X}:{sub:02X} is {got} on the drive, {value} in the description")
+    return out

@@ -1,0 +1,145 @@
+"""`hil bench --fidelity`: does a realtime run measure the controller, or the bench?
+
+N realtime runs of one case beside the lockstep reference of the same delay model (one period
+of transport delay in-period, two when pipelined), on this machine, in one invocation, with
+cyclictest's wake-up latency measured in the same invocation. A realtime figure counts only
+beside that reference, with the run's timing verdict (hil.rt.verdict).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil.config import PAPER_PERIOD_S, BusConfig, RunConfig
+from hil.errors import RecordingError, RunError
+from hil.experiments import run as hilrun
+from hil.experiments.reference import run_reference, write_run
+from hil.record import load_record
+from hil.rt.timing import CyclictestMissing, run_cyclictest, wake_percentiles
+
+CASE = {"controller": "dcarc", "contour": "circle", "set": 1, "duration": 3.0}
+# What must hold (the realtime issue): settled eps_c rms within 1.5x of lockstep in 9 of 10 runs,
+# settled eps_cM within 3x in all, no run invalid, overruns at most 0.5 % (median over the runs),
+# wake-lateness p99 within 1.5x of cyclictest's p99.
+TARGETS = {"rms_ratio": 1.5, "rms_share": 0.9, "max_ratio": 3.0, "overrun_fraction": 0.005,
+           "wake_p99_ratio": 1.5}
+
+
+def _settled(idx: dict) -> tuple[float, float]:
+    st = idx.get("settled", {})
+    return float(st.get("ec_rms_um", float("nan"))), float(st.get("ec_max_um", float("nan")))
+
+
+def fidelity(out: Path, runs: int = 10, bus: BusConfig | None = None, pipeline: bool = False,
+             period: float = PAPER_PERIOD_S, port: int = 17720, console=None) -> dict:
+    say = console.print if console else print
+    out = Path(out)
+    ref_cfg = RunConfig(**CASE, period=period, pipeline=pipeline).validate()
+    say(f"fidelity: lockstep reference ({'two periods' if pipeline else 'one period'} of delay) ...")
+    ref = write_run(out / "reference", ref_cfg, run_reference(ref_cfg), keep_cycles=False)
+    ref_rms, ref_max = _settled(ref)
+    rows, wakes = [], []
+    for i in range(runs):
+        cfg = RunConfig(**CASE, period=period, mode="realtime", rt_priority=80, controller_cpu=1, plant_cpu=0,
+                        pipeline=pipeline, telemetry_hub=f"tcp/127.0.0.1:{port}")
+        cfg, busload = hilrun.prepare(cfg, BusConfig(), bus)
+        run_dir = out / f"run{i + 1:02d}"
+        error = None
+        say(f"fidelity: realtime run {i + 1} of {runs} over {cfg.bus['interface']} ...")
+        try:
+            idx = hilrun.run(cfg, run_dir, busload)
+        except RunError as exc:
+            error = str(exc).splitlines()[0]
+            path = run_dir / "indexes.json"
+            idx = json.loads(path.read_text()) if path.exists() else {}
+        timing = idx.get("timing", {})
+        rms, mx = _settled(idx)
+        cycles = max(1, timing.get("cycles", 0) + timing.get("skipped_ticks", 0))
+        rows.append({"run": i + 1, "bus": cfg.bus["interface"], "settled_ec_rms_um": rms, "settled_ec_max_um": mx,
+                     "rms_ratio": rms / ref_rms, "max_ratio": mx / ref_max,
+                     "overruns": timing.get("overruns"), "overrun_fraction": (timing.get("overruns") or 0) / cycles,
+                     "skipped_ticks": timing.get("skipped_ticks"), "held": timing.get("held"),
+                     "late_rpdo": timing.get("late_rpdo"), "longest_stall_ms": 1e3 * timing.get("longest_stall_s", 0.0),
+                     "wake_p99_us": timing.get("wake_p99_us"), "valid": bool(timing.get("valid")) and error is None,
+                     "plant_sync_to_tpdo_p50_us": timing.get("plant_sync_to_tpdo_p50_us"),
+                     "tpdo_read_p50_us": timing.get("tpdo_read_p50_us"),
+                     "invalid_reasons": timing.get("invalid_reasons", []) + ([error] if error else [])})
+        try:
+            wakes.append(np.array(load_record(run_dir / "controller.rec")["wake_ns"]))
+        except RecordingError:
+            pass
+    say("fidelity: cyclictest, same invocation ...")
+    try:
+        cyc = run_cyclictest(period_us=int(round(period * 1e6)), loops=int(CASE["duration"] / period), priority=80)
+    except (CyclictestMissing, Exception) as exc:  # noqa: BLE001 - reported in the table
+        cyc = {"error": str(exc)}
+    ours = wake_percentiles(np.concatenate(wakes)) if wakes else {}
+    return summarise({"date": time.strftime("%Y-%m-%d %H:%M"), "case": CASE, "period_s": period,
+                      "pipeline": pipeline, "reference": {"settled_ec_rms_um": ref_rms, "settled_ec_max_um": ref_max},
+                      "runs": rows, "cyclictest": cyc, "wake": ours})
+
+
+def summarise(r: dict) -> dict:
+    rows = r["runs"]
+    n = len(rows)
+    cyc_p99 = r["cyclictest"].get("p99_us")
+    ours_p99 = r["wake"].get("p99_us")
+    r["summary"] = {
+        "runs_within_rms_ratio": sum(1 for x in rows if x["rms_ratio"] <= TARGETS["rms_ratio"]),
+        "runs_within_max_ratio": sum(1 for x in rows if x["max_ratio"] <= TARGETS["max_ratio"]),
+        "invalid_runs": sum(1 for x in rows if not x["valid"]),
+        "median_overrun_fraction": float(np.median([x["overrun_fraction"] for x in rows])) if rows else None,
+        "wake_p99_us": ours_p99, "cyclictest_p99_us": cyc_p99,
+        "wake_p99_ratio": ours_p99 / cyc_p99 if ours_p99 is not None and cyc_p99 else None,
+        "runs": n, "targets": TARGETS,
+    }
+    s = r["summary"]
+    s["holds"] = {
+        "rms": s["runs_within_rms_ratio"] >= TARGETS["rms_share"] * n,
+        "max": s["runs_within_max_ratio"] == n,
+        "no_invalid": s["invalid_runs"] == 0,
+        "overruns": s["median_overrun_fraction"] is not None and s["median_overrun_fraction"] <= TARGETS["overrun_fraction"],
+        "wake_p99": s["wake_p99_ratio"] is not None and s["wake_p99_ratio"] <= TARGETS["wake_p99_ratio"],
+    }
+    return r
+
+
+def _f(v, fmt="{:.2f}") -> str:
+    return "–" if v is None or (isinstance(v, float) and np.isnan(v)) else fmt.format(v)
+
+
+def format_fidelity(r: dict) -> str:
+    ref = r["reference"]
+    mode = "pipelined (two periods of delay)" if r["pipeline"] else "in-period (one period of delay)"
+    lines = [f"DCARC, circle, set 1, {r['case']['duration']:g} s at {r['period_s'] * 1e3:g} ms, {mode}; "
+             f"lockstep reference of the same delay model: settled εc,rms {ref['settled_ec_rms_um']:.2f} µm, "
+             f"εcM {ref['settled_ec_max_um']:.2f} µm.", "",
+             "| run | bus | verdict | settled εc,rms [µm] | ÷ lockstep | settled εcM [µm] | ÷ lockstep | overruns "
+             "| skipped | held | late RPDO | longest stall [ms] | wake p99 [µs] | plant SYNC→TPDO p50 [µs] "
+             "| SYNC→TPDO read p50 [µs] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for x in r["runs"]:
+        verdict = "valid" if x["valid"] else "INVALID: " + "; ".join(x["invalid_reasons"])
+        lines.append(f"| {x['run']} | {x['bus']} | {verdict} | {_f(x['settled_ec_rms_um'])} | {_f(x['rms_ratio'])} "
+                     f"| {_f(x['settled_ec_max_um'])} | {_f(x['max_ratio'])} | {x['overruns']} | {x['skipped_ticks']} "
+                     f"| {x['held']} | {x['late_rpdo']} | {_f(x['longest_stall_ms'])} | {_f(x['wake_p99_us'], '{:.1f}')} "
+                     f"| {_f(x.get('plant_sync_to_tpdo_p50_us'), '{:.1f}')} | {_f(x.get('tpdo_read_p50_us'), '{:.1f}')} |")
+    s = r["summary"]
+    t = s["targets"]
+    ok = {True: "holds", False: "NOT met"}
+    cyc = r["cyclictest"]
+    lines += ["", "| what must hold | here | |", "|---|---|---|",
+              f"| settled εc,rms ≤ {t['rms_ratio']}× lockstep in ≥ {t['rms_share']:.0%} of runs | "
+              f"{s['runs_within_rms_ratio']} of {s['runs']} | {ok[s['holds']['rms']]} |",
+              f"| settled εcM ≤ {t['max_ratio']}× lockstep in all runs | {s['runs_within_max_ratio']} of {s['runs']} "
+              f"| {ok[s['holds']['max']]} |",
+              f"| no run invalid | {s['invalid_runs']} invalid | {ok[s['holds']['no_invalid']]} |",
+              f"| overruns ≤ {100 * t['overrun_fraction']:.1f} % (median) | {_f(100 * (s['median_overrun_fraction'] or 0), '{:.3f}')} % "
+              f"| {ok[s['holds']['overruns']]} |",
+              f"| wake p99 ≤ {t['wake_p99_ratio']}× cyclictest's | ours {_f(s['wake_p99_us'], '{:.1f}')} µs, cyclictest "
+              f"{_f(s['cyclictest_p99_us'], '{:.1f}')} µs{' (' + cyc['error'] + ')' if 'error' in cyc else ''}, "
+              f"ratio {_f(s['wake_p99_ratio'])} | {ok[s['holds']['wake_p99']]} |"]
+    return "\n".join(lines)

@@ -1,0 +1,133 @@
+"""The reference run: controller and FMU closed in one process, with no bus.
+
+It models exactly what the bus path adds, and nothing else:
+- the encoder is sampled at the SYNC instant t_k (counts, 0.5 um);
+- the command computed from it is quantised to the 16-bit target-torque code and applied from the
+  next SYNC, t_{k+1}: one period of transport delay, as a CiA 402 drive in cyclic synchronous
+  torque mode does.
+Every later bus and real-time path is checked against this loop, cycle by cycle.
+
+This module closes the loop in one process, so it is the one place in `hil` that imports the
+controller and the plant.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from controller_rt.core import ControllerCore
+from controller_rt.laws.gains_file import load_run_gains
+from hil.config import RunConfig
+from hil.drives import FMU_FORCE_CONSTANT, drive_to_fmu_volts
+from hil.errors import ConfigError
+from hil.indexes import IndexAccumulator, compute_indexes
+from hil.record import CHUNK_ROWS, CYCLE_DTYPE, CycleRow, RecordWriter, save_cycles
+from plant_fmu.build import resolve_fmu
+from plant_fmu.fmu import GantryFMU
+
+
+class Interrupted(Exception):
+    """Ctrl-C during a run; `indexes` are those of the cycles completed before it (already written
+    to the output directory when the run had one)."""
+
+    def __init__(self, cycles: int, indexes: dict | None = None):
+        super().__init__(f"interrupted after {cycles} cycles")
+        self.cycles, self.indexes = cycles, indexes
+
+
+def iter_reference(cfg: RunConfig, progress: Callable[[int], None] | None = None,
+                   progress_every: int = 2500, chunk_rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
+    """One case, as chunks of the per-cycle record (CYCLE_DTYPE), for as long as the case runs
+    (duration inf: until Ctrl-C). On Ctrl-C the last, partial chunk comes out, then the
+    KeyboardInterrupt."""
+    cfg.validate()
+    n, Ts = cfg.cycles, cfg.period
+    core = ControllerCore(cfg.controller, cfg.contour, Ts, units=cfg.drive_description().axes,
+                          gain_scale=cfg.gain_scale, gains=load_run_gains(cfg))
+    params = cfg.plant_parameter_values()
+    # the simulated drives: 0x6071 [‰] -> force [N] -> the FMU's volts (its force constant)
+    to_fmu = [drive_to_fmu_volts(a, params.get("force_constant", FMU_FORCE_CONSTANT))
+              for a in cfg.sim_drive_description().axes]
+    disturbance = cfg.experiment_set.disturbance
+    rows = np.zeros(chunk_rows, CYCLE_DTYPE)
+    i = 0
+    # commands in flight: one period on the bus, two when the realtime loop is pipelined
+    in_flight = [(0, 0)] * (2 if cfg.pipeline else 1)
+    with GantryFMU(resolve_fmu(cfg), parameters=params) as fmu:
+        try:
+            for k in itertools.count() if n is None else range(n):
+                enc_x, enc_y, x, y, vx, vy, fx, fy = fmu.read()
+                cx, cy = core.step(k, enc_x, enc_y)
+                d_x, d_y = disturbance(k, Ts)
+                cmd_prev = in_flight.pop(0)
+                fmu.set_inputs(to_fmu[0](cmd_prev[0]), to_fmu[1](cmd_prev[1]), d_x, d_y)
+                fmu.do_step(Ts)
+                ref = core.ref
+                rows[i] = CycleRow(k=k, t=core.t, enc_x=enc_x, enc_y=enc_y, cmd_x=cx, cmd_y=cy, u_x=core.u[0],
+                                   u_y=core.u[1], xd=ref.xd, yd=ref.yd, eps_c=core.eps[0], eps_t=core.eps[1],
+                                   theta_hat=core.theta_hat, x=x, y=y, vx=vx, vy=vy, force_x=fx, force_y=fy,
+                                   d_x=d_x, d_y=d_y)
+                i += 1
+                in_flight.append((cx, cy))
+                if i == chunk_rows:
+                    yield rows.copy()
+                    i = 0
+                if progress is not None and (k + 1) % progress_every == 0:
+                    progress(progress_every)
+        except KeyboardInterrupt:
+            if i:
+                yield rows[:i].copy()
+            raise
+    if i:
+        yield rows[:i].copy()
+    if progress is not None and n is not None and n % progress_every:
+        progress(n % progress_every)
+
+
+def run_reference(cfg: RunConfig, progress: Callable[[int], None] | None = None,
+                  progress_every: int = 2500) -> np.ndarray:
+    """One case of finite duration, its whole per-cycle record (CYCLE_DTYPE) in memory."""
+    if cfg.cycles is None:
+        raise ConfigError("duration: a run with no end cannot be held in memory; write it with stream_reference")
+    chunks = list(iter_reference(cfg, progress, progress_every))
+    return np.concatenate(chunks) if chunks else np.zeros(0, CYCLE_DTYPE)
+
+
+def stream_reference(out: Path, cfg: RunConfig, progress: Callable[[int], None] | None = None,
+                     progress_every: int = 2500) -> dict:
+    """One case of any length, streamed: DIR/cycles.rec as the cycles complete, then
+    DIR/indexes.json (computed chunk by chunk). Ctrl-C writes what was completed and raises
+    `Interrupted` with its indexes."""
+    out.mkdir(parents=True, exist_ok=True)
+    writer = RecordWriter(out / "cycles.rec", CYCLE_DTYPE)
+    acc = IndexAccumulator(cfg.contour)
+    try:
+        for chunk in iter_reference(cfg, progress, progress_every):
+            writer.extend(chunk)
+            acc.add(chunk)
+    except KeyboardInterrupt:
+        writer.close()
+        indexes = _write_indexes(out, acc.result(cfg.to_dict()))
+        raise Interrupted(acc.cycles, indexes) from None
+    writer.close()
+    return _write_indexes(out, acc.result(cfg.to_dict()))
+
+
+def _write_indexes(out: Path, indexes: dict) -> dict:
+    tmp = out / "indexes.json.tmp"
+    tmp.write_text(json.dumps(indexes, indent=2, sort_keys=True) + "\n")
+    tmp.replace(out / "indexes.json")
+    return indexes
+
+
+def write_run(out: Path, cfg: RunConfig, cycles: np.ndarray, keep_cycles: bool = True) -> dict:
+    """DIR/indexes.json (and DIR/cycles.rec) of a record in memory; returns the indexes."""
+    out.mkdir(parents=True, exist_ok=True)
+    indexes = compute_indexes(cycles, cfg.contour, cfg.to_dict())
+    if keep_cycles:
+        save_cycles(out / "cycles.rec", cycles)
+    return _write_indexes(out, indexes)

@@ -1,0 +1,1 @@
+"""The real-time runtime: process set-up, loop clocks, timing statistics."""

@@ -1,0 +1,223 @@
+"""Is a realtime run a measurement of the controller, or of the bench? The timing figures of a run
+and the verdict against documented budgets. Pure numpy over the roles' per-cycle records.
+
+A realtime figure counts only if the loop kept its period: every budget below holds, the run
+ended as it should (no envelope stop, no fault), and the recording is complete. Budgets, per run:
+
+  ==================  ========  ==================================================================
+  figure              budget    why
+  ==================  ========  ==================================================================
+  overruns            1 %       an RPDO that leaves after the next SYNC takes effect a period late
+  skipped ticks       0.5 %     a skipped SYNC is a sample the law never saw
+  held commands       1 %       no fresh TPDO by the deadline: the last command held for a period
+  late RPDOs (plant)  1 %       the drive kept the previous torque for a period
+  longest stall       2 ms      10 periods at 0.2 ms: the drives ran on one command that long
+                                (or 2 periods, where that is longer: at 10 ms every gap is 10 ms)
+  grid drift          10 ppm    SYNC k is due at t0 + k Ts: any drift is a clock fault
+  lost telemetry      0         the indexes would come from an incomplete recording
+  ==================  ========  ==================================================================
+
+The SYNC grid is observed by the plant, from its receive timestamps (kernel SO_TIMESTAMPNS on
+socketcan and hostbus, not the loop's own clock): its latch times t_k against k Ts.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+BUDGETS = {
+    "overrun_fraction": 0.01,
+    "skipped_fraction": 0.005,
+    "held_fraction": 0.01,
+    "late_rpdo_fraction": 0.01,
+    "longest_stall_s": 2e-3,
+    "grid_drift_ppm": 10.0,
+}
+
+
+# the parts of a cycle's time, each from SYNC: figure name -> record field
+PARTS = {
+    "plant_sync_read": "sync_read_ns",      # the SYNC waited in the plant's socket (its wake-up)
+    "plant_sync_to_tpdo": "sync_to_tpdo_ns",  # the SYNC received to its TPDOs sent (plus the FMU step)
+    "tpdo_in": "tpdo_in_ns",                # SYNC out to the last TPDO received by the controller
+    "tpdo_read": "tpdo_read_ns",            # ... and read (its wake-up)
+}
+
+
+class Hist:
+    """A histogram of fixed-width bins from 0 (values below are counted in the first bin, above
+    the range in an overflow count): percentiles of a stream of any length in fixed memory."""
+
+    def __init__(self, width: float, top: float):
+        self.width = width
+        self.counts = np.zeros(int(round(top / width)) + 1, np.int64)
+        self.n = 0
+        self.max = None
+
+    def add(self, values: np.ndarray) -> None:
+        if not values.size:
+            return
+        idx = np.clip((values / self.width).astype(np.int64), 0, self.counts.size - 1)
+        self.counts += np.bincount(idx, minlength=self.counts.size)
+        self.n += int(values.size)
+        m = float(values.max())
+        self.max = m if self.max is None else max(self.max, m)
+
+    def percentile(self, q: float) -> float | None:
+        """The upper edge of the bin where the q-th percentile falls (the last bin: the range's top)."""
+        if not self.n:
+            return None
+        rank = max(1, int(np.ceil(q / 100.0 * self.n)))
+        i = int(np.searchsorted(np.cumsum(self.counts), rank))
+        return min(i + 1, self.counts.size - 1) * self.width
+
+
+class TimingAccumulator:
+    """The figures the verdict judges, from the two roles' records (CONTROLLER_DTYPE and
+    PLANT_DTYPE rows, each in k order), one chunk at a time: any run length in fixed memory."""
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self.n = 0
+        self.k_first = self.k_last = None
+        self.sums = {"overruns": 0, "held": 0, "late_rpdo": 0}
+        self.longest_stall_s = 0.0
+        self._last_sync = None
+        self.wake = Hist(0.1, 100_000.0)          # µs
+        self.sync_to_rpdo = Hist(0.1, 100_000.0)  # µs
+        self.compute = Hist(0.1, 100_000.0)       # µs
+        # where a cycle's time goes [µs]: the SYNC in the plant's socket, SYNC to TPDO out at the
+        # plant, SYNC out to the TPDO received and read at the controller (recordings of schema 3 on)
+        self.parts = {name: Hist(0.1, 100_000.0) for name in PARTS}
+        self.jitter = Hist(0.05, 10_000.0)        # |controller SYNC interval - Ts| [µs]
+        self.plant_jitter = Hist(0.05, 10_000.0)  # |plant-observed interval - Ts| [µs], consecutive k
+        self._periods = [0, 0.0, 0.0]            # n, sum, sum of squares of the SYNC intervals [µs]
+        self._grid = [0, 0.0, 0.0, 0.0, 0.0]     # n, Sx, Sy, Sxx, Sxy of the plant's lateness on the grid
+        self._plant0 = self._plant_last = None   # (k, t) of the plant's first and last row
+
+    def add(self, controller: np.ndarray, plant: np.ndarray) -> "TimingAccumulator":
+        c, p = controller, plant
+        if c.size:
+            if self.k_first is None:
+                self.k_first = int(c["k"][0])
+            self.k_last = int(c["k"][-1])
+            self.n += int(c.size)
+            self.sums["overruns"] += int(c["overrun"].sum())
+            held = c["held"].astype(bool)
+            self.sums["held"] += int(held.sum())
+            sync = c["sync_ns"].astype(np.int64)
+            if self._last_sync is not None:
+                sync = np.concatenate(([self._last_sync], sync))
+            gaps_us = np.diff(sync) / 1e3
+            if gaps_us.size:
+                self.longest_stall_s = max(self.longest_stall_s, float(gaps_us.max()) / 1e6)
+                self.jitter.add(np.abs(gaps_us - self.period_s * 1e6))
+                self._periods[0] += int(gaps_us.size)
+                self._periods[1] += float(gaps_us.sum())
+                self._periods[2] += float(np.square(gaps_us).sum())
+            self._last_sync = int(sync[-1])
+            self.wake.add(c["wake_ns"].astype(np.float64) / 1e3)
+            self.compute.add(c["compute_ns"].astype(np.float64) / 1e3)
+            self.sync_to_rpdo.add(c["sync_to_rpdo_ns"][~held].astype(np.float64) / 1e3)
+            self._add_parts(c, ~held)
+        if p.size:
+            self.sums["late_rpdo"] += int(p["rpdo_late"].sum())
+            self._add_parts(p, slice(None))
+            k, t = p["k"].astype(np.int64), p["t"].astype(np.float64)
+            if self._plant0 is None:
+                self._plant0 = (int(k[0]), float(t[0]))
+            if self._plant_last is not None:
+                k = np.concatenate(([self._plant_last[0]], k))
+                t = np.concatenate(([self._plant_last[1]], t))
+            consecutive = np.diff(k) == 1
+            self.plant_jitter.add(np.abs(np.diff(t)[consecutive] - self.period_s) * 1e6)
+            k0, t0 = self._plant0
+            x = (p["k"].astype(np.int64) - k0) * self.period_s  # where the SYNC is due on the grid [s]
+            y = (p["t"] - t0 - x) * 1e6                         # how late the plant saw it [µs]
+            g = self._grid
+            g[0] += int(x.size)
+            g[1] += float(x.sum())
+            g[2] += float(y.sum())
+            g[3] += float(np.square(x).sum())
+            g[4] += float((x * y).sum())
+            self._plant_last = (int(p["k"][-1]), float(p["t"][-1]))
+        return self
+
+    def _add_parts(self, rows: np.ndarray, keep) -> None:
+        for name, field in PARTS.items():
+            if field in (rows.dtype.names or ()):
+                self.parts[name].add(rows[field][keep].astype(np.float64) / 1e3)
+
+    def figures(self) -> dict:
+        out: dict = {"cycles": self.n, "period_s": self.period_s}
+        if not self.n:
+            return out
+        out["skipped_ticks"] = self.k_last - self.k_first + 1 - self.n
+        out.update(self.sums)
+        out["longest_stall_s"] = self.longest_stall_s
+        out["wake_p50_us"], out["wake_p99_us"] = self.wake.percentile(50), self.wake.percentile(99)
+        out["wake_p999_us"], out["wake_max_us"] = self.wake.percentile(99.9), self.wake.max
+        out["sync_to_rpdo_p50_us"] = self.sync_to_rpdo.percentile(50)
+        out["sync_to_rpdo_p90_us"] = self.sync_to_rpdo.percentile(90)
+        out["sync_to_rpdo_p99_us"] = self.sync_to_rpdo.percentile(99)
+        out["compute_p99_us"] = self.compute.percentile(99)
+        for name, h in self.parts.items():
+            if h.n:
+                out[f"{name}_p50_us"], out[f"{name}_p99_us"] = h.percentile(50), h.percentile(99)
+        n, s, s2 = self._periods
+        if n:
+            mean = s / n
+            out["period_mean_us"] = mean
+            out["period_std_us"] = float(np.sqrt(max(0.0, s2 / n - mean * mean)))
+            out["jitter_p50_us"], out["jitter_p99_us"] = self.jitter.percentile(50), self.jitter.percentile(99)
+            out["jitter_p999_us"], out["jitter_max_us"] = self.jitter.percentile(99.9), self.jitter.max
+        if self.plant_jitter.n:
+            out["plant_period_jitter_p50_us"] = self.plant_jitter.percentile(50)
+            out["plant_period_jitter_p99_us"] = self.plant_jitter.percentile(99)
+            out["plant_period_jitter_max_us"] = self.plant_jitter.max
+        n, sx, sy, sxx, sxy = self._grid
+        den = n * sxx - sx * sx
+        if n > 2 and den > 0:
+            out["grid_drift_ppm"] = (n * sxy - sx * sy) / den  # µs of lateness per s of grid
+        out["deadline_misses"] = self.sums["late_rpdo"]
+        return out
+
+
+def realtime_figures(controller: np.ndarray, plant: np.ndarray, period_s: float) -> dict:
+    """The timing figures of whole records at once (see TimingAccumulator)."""
+    return TimingAccumulator(period_s).add(controller, plant).figures()
+
+
+def judge(figures: dict, outcome: str = "completed", lost_samples: int = 0,
+          budgets: dict | None = None) -> tuple[bool, list[str]]:
+    """(valid, reasons): each reason names the figure, its value and its budget."""
+    b = dict(BUDGETS, **(budgets or {}))
+    reasons = []
+    if outcome != "completed":
+        reasons.append(f"the run ended with outcome {outcome!r}")
+    n = figures.get("cycles", 0)
+    if not n:
+        return False, reasons + ["no cycle was recorded"]
+    span = n + figures.get("skipped_ticks", 0)
+    for key, budget_key, what in (("overruns", "overrun_fraction", "overruns"),
+                                  ("skipped_ticks", "skipped_fraction", "skipped ticks"),
+                                  ("held", "held_fraction", "held commands (no fresh TPDO by the deadline)"),
+                                  ("late_rpdo", "late_rpdo_fraction", "late RPDOs at the drives")):
+        frac = figures.get(key, 0) / span
+        if frac > b[budget_key]:
+            reasons.append(f"{what}: {figures[key]} of {span} cycles ({100 * frac:.2f} %), "
+                           f"budget {100 * b[budget_key]:.2f} %")
+    stall = figures.get("longest_stall_s", 0.0)
+    stall_budget = max(b["longest_stall_s"], 2 * figures.get("period_s", 0.0))
+    if stall > stall_budget:
+        reasons.append(f"longest stall {stall * 1e3:.2f} ms, budget {stall_budget * 1e3:.2f} ms")
+    drift = figures.get("grid_drift_ppm")
+    # over less than half a second the µs stamps cannot resolve 10 ppm
+    if drift is not None and span * figures.get("period_s", 2e-4) >= 0.5 and abs(drift) > b["grid_drift_ppm"]:
+        reasons.append(f"SYNC grid drift {drift:.1f} ppm, budget {b['grid_drift_ppm']:.0f} ppm")
+    if lost_samples:
+        reasons.append(f"{lost_samples} telemetry samples lost: the indexes come from an incomplete recording")
+    return not reasons, reasons
+
+
+def verdict_line(valid: bool, reasons: list[str]) -> str:
+    return "VALID" if valid else "INVALID: " + "; ".join(reasons)

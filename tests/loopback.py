@@ -1,0 +1,35 @@
+"""What the tests that open Zenoh sessions on loopback share: a free TCP port, and no Zenoh
+shared-memory file left behind in /dev/shm (import `no_leftover_shm` into a test module to use it)."""
+from __future__ import annotations
+
+import glob
+import os
+import random
+import socket
+
+import pytest
+
+
+def free_port(base: int, tries: int = 100) -> int:
+    """A TCP port in base..base+999 that nothing listens on at 127.0.0.1 now (each module its own
+    thousand, so that modules run side by side do not collide)."""
+    for _ in range(tries):
+        port = random.randint(base, base + 999)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+                return port
+            except OSError:
+                continue
+    raise RuntimeError(f"no free port in {base}-{base + 999}")
+
+
+@pytest.fixture(autouse=True)
+def no_leftover_shm():
+    before = set(glob.glob("/dev/shm/*zenoh*"))
+    yield
+    for path in set(glob.glob("/dev/shm/*zenoh*")) - before:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass

@@ -1,0 +1,47 @@
+"""A minute of realtime at 0.5 ms (120,000 cycles), to show memory stays flat (hil bench --soak is
+the 30-minute version): every role's resident memory, sampled every 2 s, grows by at most 5 MB a
+minute after the first 15 s. The 30-minute budget is 1.7 MB a minute (50 MB); over 45 s the
+estimate of the slope is noisier, so the test allows 5. The slope is that of the RSS floor (the
+least of each 10 s); for the logger the test takes its own RSS samples at moments when nothing was
+queued (logger_memory). Preallocating the whole run's records, as the roles did before, grows the
+controller alone by 53 MB a minute (177 bytes a cycle).
+
+Why 0.5 ms and not 0.2: this test is about memory, and on a 2-core machine at 0.2 ms the two
+realtime roles take 0.8 CPU-s a second each, so the logger is starved: on this VM (2026-12-16) its
+queue held 130-370 batches for the whole run and CI measured 8.6 and 12.3 MB/min of backlog, not of
+leak; the same run also ended in the envelope's stop after 15 s on a noisy host. At 0.5 ms the
+logger keeps up (0-1 batches queued) and the slope is that of what every role keeps."""
+from hil.experiments.soak import growth_mb_per_min, soak
+
+BOUND_MB_PER_MIN = 5.0
+
+
+def test_a_minute_of_realtime_keeps_every_role_s_memory_flat(tmp_path):
+    r = soak(tmp_path / "soak", minutes=1.0, every_s=2.0, after_s=15.0, port=17731, period=5e-4)
+    # the envelope may stop a run the shared host stalled (2026-12-16 22:05 UTC, heavy steal time:
+    # a 4.8 mm contour error at cycle 117,385 of 120,000); memory is this test's subject, and the
+    # slopes are those of the cycles before the stop, so a stop after 45 of the 60 s still counts
+    err = r["error"]
+    assert err is None or (err.startswith("outcome envelope") and r["cycles"] >= 90_000), err
+    assert set(r["growth_mb_per_min"]) >= {"controller", "plant", "logger"}
+    for role in ("controller", "plant", "logger"):
+        slope = r["growth_mb_per_min"][role]
+        print(f"{role}: RSS {slope:+.3f} MB/min after 15 s")
+        assert slope is not None and slope <= BOUND_MB_PER_MIN, (role, slope)
+    assert r["lost_samples"]["total"] == 0
+    assert r["indexes_match_report"] is True
+    assert (tmp_path / "soak" / "soak_rss.png").stat().st_size > 0
+
+
+def test_the_growth_estimate_sees_a_leak():
+    """The slope estimate itself, on a process that leaks 53 MB a minute and one that does not."""
+    leak = [{"t_s": t, "controller": {"rss_mb": 100 + 53 * t / 60}} for t in range(0, 120, 2)]
+    flat = [{"t_s": t, "controller": {"rss_mb": 100 + (t % 7) * 0.1}} for t in range(0, 120, 2)]
+    # the logger's backlog: +8 MB for 4 s late in the run, written and freed again
+    burst = [{"t_s": t, "logger": {"rss_mb": 100 + (8 if 44 <= t < 48 else 0)}} for t in range(0, 62, 2)]
+    leak_burst = [{"t_s": t, "logger": {"rss_mb": 100 + 53 * t / 60 + (8 if 44 <= t < 48 else 0)}}
+                  for t in range(0, 62, 2)]
+    assert growth_mb_per_min(leak, "controller", 15) > 50
+    assert abs(growth_mb_per_min(flat, "controller", 15)) < 0.5
+    assert abs(growth_mb_per_min(burst, "logger", 15)) < 0.5  # a plain least-squares slope: 6 MB/min
+    assert growth_mb_per_min(leak_burst, "logger", 15) > 45
