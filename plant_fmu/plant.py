@@ -50,8 +50,8 @@ log = logging.getLogger("hil.plant")
 
 SYNC_LEAD_S = 30e-6   # realtime: start polling this long before a SYNC is due
 SYNC_LATE_S = 50e-6  # and poll until this long after, then block
-MAX_SYNC_GAP_US = 1_000_000
-IDLE_S = 0.05  # the longest the loop blocks without a frame  # a longer gap between two SYNCs is a step of the wall clock
+MAX_SYNC_GAP_US = 1_000_000  # a longer gap between two SYNCs is a step of the wall clock
+IDLE_S = 0.05  # the longest the loop blocks without a frame
 
 
 class Plant:

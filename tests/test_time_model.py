@@ -150,6 +150,7 @@ def test_the_verdict_judges_skips_bursts_and_overruns():
     fig = realtime_figures(c, p, 2e-4)
     assert fig["skipped_ticks"] == 5 and abs(fig["grid_drift_ppm"]) < 1e-6  # a skip is not drift
     assert fig["plant_period_jitter_p99_us"] <= 0.05  # the first bin of the 0.05 µs histogram
+    assert fig["plant_lateness_p99_us"] == 0.0  # a skipped tick is not a late one
     assert judge(fig) == (True, [])
     c, p = _records(20_000, skip=range(5000, 5010))  # 2.2 ms without a SYNC
     valid, reasons = judge(realtime_figures(c, p, 2e-4))
@@ -157,6 +158,10 @@ def test_the_verdict_judges_skips_bursts_and_overruns():
     c, p = _records(20_000, bursts_every=500)  # the plant sees the bursts the loop itself hides
     fig = realtime_figures(c, p, 2e-4)
     assert fig["plant_period_jitter_p99_us"] > 150 and fig["skipped_ticks"] == 0
+    assert 500 < fig["plant_lateness_p99_us"] < 2000  # the bursts (2 % of the SYNCs) went out 0.2-2 ms late
+    c, p = _records(20_000)
+    c["compute_ns"][::5] = 300_000  # a loop whose own work takes 300 µs in every 5th cycle
+    assert realtime_figures(c, p, 2e-4)["compute_p90_us"] >= 300
     c, p = _records(20_000)
     c["overrun"][::5] = 1
     valid, reasons = judge(realtime_figures(c, p, 2e-4))

@@ -43,6 +43,9 @@ PARTS = {
 }
 
 
+LATENESS_OFFSET_US = 100_000.0
+
+
 class Hist:
     """A histogram of fixed-width bins from 0 (values below are counted in the first bin, above
     the range in an overflow count): percentiles of a stream of any length in fixed memory."""
@@ -92,6 +95,9 @@ class TimingAccumulator:
         self.plant_jitter = Hist(0.05, 10_000.0)  # |plant-observed interval - Ts| [µs], consecutive k
         self._periods = [0, 0.0, 0.0]            # n, sum, sum of squares of the SYNC intervals [µs]
         self._grid = [0, 0.0, 0.0, 0.0, 0.0]     # n, Sx, Sy, Sxx, Sxy of the plant's lateness on the grid
+        # the plant's lateness on the grid [µs], relative to its first SYNC's, shifted by
+        # LATENESS_OFFSET_US so that SYNCs earlier than the first stay in range
+        self.lateness = Hist(0.5, 2 * LATENESS_OFFSET_US)
         self._plant0 = self._plant_last = None   # (k, t) of the plant's first and last row
 
     def add(self, controller: np.ndarray, plant: np.ndarray) -> "TimingAccumulator":
@@ -133,6 +139,7 @@ class TimingAccumulator:
             k0, t0 = self._plant0
             x = (p["k"].astype(np.int64) - k0) * self.period_s  # where the SYNC is due on the grid [s]
             y = (p["t"] - t0 - x) * 1e6                         # how late the plant saw it [µs]
+            self.lateness.add(y + LATENESS_OFFSET_US)
             g = self._grid
             g[0] += int(x.size)
             g[1] += float(x.sum())
@@ -159,7 +166,7 @@ class TimingAccumulator:
         out["sync_to_rpdo_p50_us"] = self.sync_to_rpdo.percentile(50)
         out["sync_to_rpdo_p90_us"] = self.sync_to_rpdo.percentile(90)
         out["sync_to_rpdo_p99_us"] = self.sync_to_rpdo.percentile(99)
-        out["compute_p99_us"] = self.compute.percentile(99)
+        out["compute_p90_us"], out["compute_p99_us"] = self.compute.percentile(90), self.compute.percentile(99)
         for name, h in self.parts.items():
             if h.n:
                 out[f"{name}_p50_us"], out[f"{name}_p99_us"] = h.percentile(50), h.percentile(99)
@@ -174,6 +181,10 @@ class TimingAccumulator:
             out["plant_period_jitter_p50_us"] = self.plant_jitter.percentile(50)
             out["plant_period_jitter_p99_us"] = self.plant_jitter.percentile(99)
             out["plant_period_jitter_max_us"] = self.plant_jitter.max
+        if self.lateness.n:
+            # how much later than the median SYNC the latest 1 % came: a loop that skips a missed
+            # tick never sends a SYNC more than a period late; one that catches up in a burst does
+            out["plant_lateness_p99_us"] = self.lateness.percentile(99) - self.lateness.percentile(50)
         n, sx, sy, sxx, sxy = self._grid
         den = n * sxx - sx * sx
         if n > 2 and den > 0:
