@@ -70,11 +70,20 @@ def test_bad_fmu_is_a_clear_error(tmp_path, capsys):
     assert "nope.fmu" in capsys.readouterr().err
 
 
+def _running(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
 @needs_root
 def test_when_the_plant_dies_the_controller_stops_within_100_ms(tmp_path):
     """The supervisor polls every 5 ms and gives SIGTERM 50 ms before SIGKILL, so the controller is
-    gone at most about 55 ms after the plant (sooner when it handles SIGTERM at once). The check
-    is the README's 100 ms: the 45 ms left are for scheduling noise on a loaded 2-core VM."""
+    gone about 60 ms after the plant (sooner when it finishes its SIGTERM shutdown within the
+    grace; measured 2026-12-18: 62-64 ms, the supervisor noticing at 11 ms, SIGKILL at 62). The
+    check is the README's 100 ms: the rest is for scheduling noise on a loaded 2-core VM."""
     before = namespaces()
     cfg = RunConfig(duration=60.0)
     cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
@@ -84,9 +93,13 @@ def test_when_the_plant_dies_the_controller_stops_within_100_ms(tmp_path):
     def killer(procs):
         def go():
             time.sleep(1.5)
+            pid = procs["controller"].pid
             procs["plant"].kill()
             t0 = time.monotonic()
-            procs["controller"].wait(5)
+            # Popen.wait(timeout) polls at 0.5, 1, 2 ... 32, then every 50 ms: a death at 63 ms
+            # showed at 113.5 ms. /proc, every millisecond: gone, or a zombie the run reaps later.
+            while time.monotonic() - t0 < 5 and _running(pid):
+                time.sleep(0.001)
             seen["dt"] = time.monotonic() - t0
         threads.append(threading.Thread(target=go, daemon=True))
         threads[0].start()

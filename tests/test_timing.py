@@ -17,7 +17,7 @@ These tests judge the loop, not the machine it shares. What is checked, and by w
 Held commands, overruns as a whole and the period's jitter are printed, not bounded: they
 measure the bench on the host of the moment as much as the loop. CI on 2026-12-17 held 50-59 %
 of the cycles with a plant-observed median jitter of 44-46 µs, and this VM on 2026-12-18
-13:00-13:30 UTC 40-100 % (jitter 35-82 µs, the plant reading its SYNCs 35-170 µs late), while
+12:00-12:15 UTC 40-100 % (jitter 35-82 µs, the plant reading its SYNCs 35-170 µs late), while
 on quiet hours it holds 1.7-3.4 % (jitter under 5 µs). The realtime verdict (hil.rt.verdict)
 holds every run to its budgets for those, and `hil bench --fidelity` quotes them.
 The bounds still fail, by far, each of the deliberately broken loops below:
@@ -39,7 +39,7 @@ pytestmark = [pytest.mark.timing,
               pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO (and a namespace, where used) need root")]
 
 CYCLES = 10_000
-# calibration, this VM, 2026-12-18 13:00-13:50 UTC (a noisy host: 40-73 % of the cycles held):
+# calibration, this VM, 2026-12-18 12:00-12:15 UTC (a noisy host: 40-73 % of the cycles held):
 DRIFT_PPM = 50.0           # good runs -17...+6 ppm; the naive loop 434,000-464,000 ppm
 LATENESS_P99_US = 300.0    # 1.5 Ts: good runs 78-146 µs; the catch-up loop 1375-1670 µs
 COMPUTE_P90_US = 200.0     # Ts: good runs 63-77 µs (28-104 µs in cut-short runs); the slow loop 278-317 µs
@@ -50,7 +50,7 @@ PRINTED = ("held", "overruns", "plant_period_jitter_p50_us", "plant_period_jitte
 
 # What the loop does with the gantry is not what these tests are about: a 5 ms stall of the shared
 # VM (25 cycles without a TPDO) would end a run in the envelope's fault stop, and a slow phase of
-# the host a run that holds most of its commands (2026-12-18 13:00 UTC on this VM: 40-100 % held)
+# the host a run that holds most of its commands (2026-12-18 12:00 UTC on this VM: 40-100 % held)
 # in the envelope's stop for the runaway that follows (contour error, speed, position limits,
 # within 0.1-0.8 s). The statistics judge the loop over all its cycles instead.
 NO_ENVELOPE = {"stale_cycles": 1_000_000, "contour_error_m": 1e3, "following_error_m": 1e3, "speed_mps": 1e6,
