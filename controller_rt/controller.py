@@ -56,6 +56,8 @@ class ControllerRole:
                                    publish=self.telemetry.push,
                                    limits=Limits.from_dict({**self.drives.envelope, **cfg.envelope}))
         self.cyclic.slow_every, self.cyclic.slow_us = cfg.slow_every, cfg.slow_us
+        self.cyclic.heartbeat = DriveMaster.heartbeat_message()
+        self.cyclic.heartbeat_every = max(1, round(cfg.heartbeat_ms * 1e-3 / cfg.period))
         self.cyclic.detections.on_event = lambda **record: self.telemetry.event("detected", **record)
         self.setup_report = ""
         self.outcome = "completed"

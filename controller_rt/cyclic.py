@@ -116,6 +116,12 @@ class CyclicMaster:
         self._stale_run = 0
         self._last_t = 0.0
         self.slow_every = self.slow_us = 0  # a deliberately slow law (timing tests)
+        # realtime: the master's heartbeat also goes out from the loop, every `heartbeat_every`
+        # ticks (set by the controller): python-can's periodic-send thread runs SCHED_OTHER on the
+        # plant's CPU, where the plant's SCHED_FIFO loop starved it for 1 s in a slow hour of this
+        # VM (the drives' heartbeat consumers then faulted them)
+        self.heartbeat = None
+        self.heartbeat_every = 0
 
     def set_profile(self, profile) -> None:
         """The profile the drives were configured with at boot (whether TPDOs are stamped)."""
@@ -340,6 +346,7 @@ class CyclicMaster:
         serves, until the run's cycles are done or a stop is requested. Ticks the clock skipped
         after a stall are counted, never served late in a burst."""
         clock.start()
+        next_heartbeat = 0
         try:
             for i in itertools.count():
                 if self.stop_requested:
@@ -349,6 +356,9 @@ class CyclicMaster:
                 if self.cycles is not None and k >= self.cycles:
                     return
                 yield i, k, wake, clock.deadline_ns
+                if self.heartbeat_every and k >= next_heartbeat:  # on the grid, skipped ticks or not
+                    self.bus.send(self.heartbeat)
+                    next_heartbeat = k + self.heartbeat_every
                 if progress is not None and (i + 1) % progress_every == 0:
                     progress(k)
         finally:

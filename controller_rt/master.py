@@ -333,10 +333,13 @@ class DriveMaster:
             self._sdo_write(node, cw_index, 0, "H", command, f"controlword ({state} -> {nxt})")
         raise BootError(f"{where}: did not reach OPERATION ENABLED (last state {state})")
 
+    @staticmethod
+    def heartbeat_message() -> can.Message:
+        return can.Message(arbitration_id=cia.heartbeat_id(MASTER_NODE_ID), data=[cia.OPERATIONAL],
+                           is_extended_id=False)
+
     def _start_heartbeat(self) -> None:
-        msg = can.Message(arbitration_id=cia.heartbeat_id(MASTER_NODE_ID), data=[cia.OPERATIONAL],
-                          is_extended_id=False)
-        self._heartbeat_task = self.bus.send_periodic(msg, self.heartbeat_ms / 1000.0)
+        self._heartbeat_task = self.bus.send_periodic(self.heartbeat_message(), self.heartbeat_ms / 1000.0)
 
     # -- shutdown -----------------------------------------------------------------------------
     def _confirm_disabled(self, timeout: float = None) -> bool:

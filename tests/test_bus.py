@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from busrig import Rig
 
+from controller_rt.controller import ControllerRole
 from controller_rt.master import BootError
 from hil.can import schedule as cs
 from hil.can.cia import (
@@ -144,6 +145,29 @@ def test_heartbeat_loss_faults_the_drive_and_the_controller_stops():
     assert len(after) <= 3, f"{len(after)} SYNCs after the fault"
     assert rig.role.cyclic.k < cfg.cycles
     assert rows["torque_x"][-1] == 0 and rows["torque_y"][-1] == 0
+
+
+def test_the_realtime_loop_sends_the_master_heartbeat_itself():
+    """Realtime: the master's heartbeat goes out from the cyclic loop every heartbeat_ms, so a
+    periodic-send thread starved of CPU (as the plant's SCHED_FIFO loop starved it for 1 s on this
+    VM) cannot fault the drives. Here that thread is stopped once the drives are enabled; the
+    drive's consumer (300 ms: the loop starts ~0.1 s after that) sees a heartbeat every 20 ms
+    from the first SYNC on, and the run completes."""
+    cfg = RunConfig(profile="fd", mode="realtime", duration=1.0, heartbeat_ms=20, consumer_timeout_ms=300,
+                    envelope={"stale_cycles": 100_000, "contour_error_m": 10.0, "following_error_m": 10.0,
+                              "speed_mps": 1e3, "x_range_m": (-1e3, 1e3), "y_range_m": (-1e3, 1e3)})
+    with Rig(cfg, listen=True) as rig:
+        role = ControllerRole(rig.cfg, bus=rig._bus(None), close_bus=True)
+        rig.role = role
+        role.run(on_enabled=lambda: role.master._heartbeat_task.stop())
+        frames = rig.frames()
+        node = rig.plant.nodes[0]
+    first_sync = next(m.timestamp for m in frames if m.arbitration_id == 0x080)
+    last_sync = [m.timestamp for m in frames if m.arbitration_id == 0x080][-1]
+    beats = [m.timestamp for m in frames if m.arbitration_id == 0x77F and first_sync <= m.timestamp <= last_sync]
+    assert role.outcome == "completed" and len(beats) >= 0.5 * (last_sync - first_sync) / 0.020, len(beats)
+    assert max(np.diff(beats)) < 0.100
+    assert all(d.state is not State.FAULT for d in node.cia402)
 
 
 def test_unknown_node_is_a_clear_error():
