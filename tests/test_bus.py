@@ -1,5 +1,6 @@
 """The CANopen path: controller and plant over a bus, against the reference, frame by frame."""
 import struct
+import sys
 import time
 from pathlib import Path
 
@@ -147,7 +148,7 @@ def test_heartbeat_loss_faults_the_drive_and_the_controller_stops():
     assert rows["torque_x"][-1] == 0 and rows["torque_y"][-1] == 0
 
 
-def test_the_realtime_loop_sends_the_master_heartbeat_itself():
+def test_the_realtime_loop_sends_the_master_heartbeat_itself(monkeypatch):
     """Realtime: the master's heartbeat goes out from the cyclic loop every heartbeat_ms, so a
     periodic-send thread starved of CPU (as the plant's SCHED_FIFO loop starved it for 1 s on this
     VM) cannot fault the drives. Here that thread is stopped once the drives are enabled; the
@@ -156,6 +157,9 @@ def test_the_realtime_loop_sends_the_master_heartbeat_itself():
     cfg = RunConfig(profile="fd", mode="realtime", duration=1.0, heartbeat_ms=20, consumer_timeout_ms=300,
                     envelope={"stale_cycles": 100_000, "contour_error_m": 10.0, "following_error_m": 10.0,
                               "speed_mps": 1e3, "x_range_m": (-1e3, 1e3), "y_range_m": (-1e3, 1e3)})
+    # in this process: no SCHED_FIFO, mlockall or frozen gc for the rest of the session
+    monkeypatch.setattr("controller_rt.controller.setup_realtime", lambda **kw: [])
+    monkeypatch.setattr(sys, "setswitchinterval", lambda s: None)
     with Rig(cfg, listen=True) as rig:
         role = ControllerRole(rig.cfg, bus=rig._bus(None), close_bus=True)
         rig.role = role
