@@ -103,6 +103,7 @@ CHUNK_SIZE = 1024 * 1024
 # leaves an index entry in memory until the file is finished: 256 KiB chunks flushed every 0.05 s
 # (20 a second at 0.2 ms) kept 0.7 MB a minute, 1 MiB every 0.2 s a quarter of that.
 FLUSH_EVERY_S = 0.2
+END_EVENT_GRACE_S = 0.2  # a role's liveliness gone: how long its end event may still be on its way
 TOPICS = {"controller": "/controller/cycles", "plant": "/plant/cycles"}
 TRIM_EVERY_S = 2.0  # hand freed heap back to the OS (glibc malloc_trim), see _trimmer
 PAGE_SIZE = os.sysconf("SC_PAGE_SIZE")
@@ -562,18 +563,20 @@ class Logger:
             if self._stop_reason:
                 return self._stop_reason
             # liveliness travels at a higher priority than data: give a late end event a moment
-            died = [r for r in self._gone if r not in self._end_seen and now - self._gone[r] >= 0.2]
-            if died:
-                role = min(died, key=self._gone.get)
-                return f"{role} left without an end event (liveliness token gone: it died)"
             t_end = self._end_seen.get("controller")
             if t_end is not None:
                 if "plant" in self._end_seen:
                     return "end of run (controller and plant end events)"
                 if "plant" in self._gone:
-                    return "end of run (controller end event, plant left)"
+                    if now - self._gone["plant"] >= END_EVENT_GRACE_S:
+                        return "end of run (controller end event, plant left)"
+                    return None
                 if "plant" not in self._ever_alive and now - t_end >= self.idle_end_s:
                     return "end of run (controller end event; no plant)"
+            died = [r for r in self._gone if r not in self._end_seen and now - self._gone[r] >= END_EVENT_GRACE_S]
+            if died:
+                role = min(died, key=self._gone.get)
+                return f"{role} left without an end event (liveliness token gone: it died)"
         return None
 
     def wait(self, timeout: float | None = None) -> str:
