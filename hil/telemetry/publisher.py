@@ -49,7 +49,7 @@ class Publisher:
     """
 
     def __init__(self, session: zenoh.Session, run_id: str, role: str, batch: int = 50,
-                 max_pending: int = 256, sender_priority: int | None = None, sink=None,
+                 max_pending: int = 1024, sender_priority: int | None = None, sink=None,
                  sender_cpu: int | None = None):
         if role not in ROLE_CODES:
             raise ValueError(f"role: {role!r} is not one of {', '.join(ROLES)}")
@@ -68,8 +68,10 @@ class Publisher:
         self._i = 0
         self._pool: list[np.ndarray] = [np.zeros(self.batch, self.dtype) for _ in range(4)]
         self._buf = self._pool.pop()
-        # 256 batches of 50: 2.56 s of a 5 kHz role, what a logger starved by the two realtime
-        # loops on a 2-core machine fell behind by (64 lost partial batches there)
+        # 1024 batches of 50: 10.24 s of a 5 kHz role (6 MB of the plant's rows, 10 MB of the
+        # controller's), allocated only while the sender is behind. 256 (2.56 s) overflowed in a
+        # slow hour of this VM (2026-12-18): the plant's sender, one priority below its loop on the
+        # loop's CPU, runs only while that loop sleeps, and the loop then barely slept
         self._queue: queue.Queue = queue.Queue(maxsize=max_pending)
         # BLOCK, in the sender thread only: when the hub is slow the sender waits, the bounded
         # queue in front of it absorbs up to max_pending batches, and only a full queue drops (and
