@@ -11,6 +11,11 @@ from hil.config import BusConfig, RunConfig
 from hil.record import merge_roles
 from plant_fmu.plant import Plant
 
+# An envelope that never trips, for tests whose subject is not what the gantry does (timing,
+# telemetry, heartbeats): no communication-loss stop, no error, speed or position limit in reach.
+NO_ENVELOPE = {"stale_cycles": 1_000_000, "contour_error_m": 1e3, "following_error_m": 1e3, "speed_mps": 1e6,
+               "x_range_m": (-1e6, 1e6), "y_range_m": (-1e6, 1e6)}
+
 
 class Rig:
     """`plant_faults` / `controller_faults`: (on_send, on_recv) hooks of a hil.can.faults.FaultyBus

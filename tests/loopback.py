@@ -1,11 +1,13 @@
-"""What the tests that open Zenoh sessions on loopback share: a free TCP port, and no Zenoh
-shared-memory file left behind in /dev/shm (import `no_leftover_shm` into a test module to use it)."""
+"""What the tests that open Zenoh sessions on loopback share: a free TCP port, a wait for a
+condition, a sink that loses one batch, and no Zenoh shared-memory file left behind in /dev/shm
+(import `no_leftover_shm` into a test module to use it)."""
 from __future__ import annotations
 
 import glob
 import os
 import random
 import socket
+import time
 
 import pytest
 
@@ -22,6 +24,30 @@ def free_port(base: int, tries: int = 100) -> int:
             except OSError:
                 continue
     raise RuntimeError(f"no free port in {base}-{base + 999}")
+
+
+def wait_until(cond, timeout, step=0.01):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+class DropOne:
+    """Forwards puts to the real publisher except the `which`-th one (a batch lost on its way)."""
+
+    def __init__(self, real, which):
+        self.real, self.which, self.calls = real, which, 0
+
+    def put(self, payload):
+        self.calls += 1
+        if self.calls != self.which:
+            self.real.put(payload)
+
+    def undeclare(self):
+        self.real.undeclare()
 
 
 @pytest.fixture(autouse=True)

@@ -7,7 +7,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from busrig import Rig
+from busrig import NO_ENVELOPE, Rig
 
 from controller_rt.controller import ControllerRole
 from controller_rt.master import BootError
@@ -155,8 +155,7 @@ def test_the_realtime_loop_sends_the_master_heartbeat_itself(monkeypatch):
     drive's consumer (300 ms: the loop starts ~0.1 s after that) sees a heartbeat every 20 ms
     from the first SYNC on, and the run completes."""
     cfg = RunConfig(profile="fd", mode="realtime", duration=1.0, heartbeat_ms=20, consumer_timeout_ms=300,
-                    envelope={"stale_cycles": 100_000, "contour_error_m": 10.0, "following_error_m": 10.0,
-                              "speed_mps": 1e3, "x_range_m": (-1e3, 1e3), "y_range_m": (-1e3, 1e3)})
+                    envelope=NO_ENVELOPE)
     # in this process: no SCHED_FIFO, mlockall or frozen gc for the rest of the session
     monkeypatch.setattr("controller_rt.controller.setup_realtime", lambda **kw: [])
     monkeypatch.setattr(sys, "setswitchinterval", lambda s: None)

@@ -25,7 +25,11 @@ import numpy as np
 import pytest
 import yaml
 import zenoh
-from loopback import no_leftover_shm  # noqa: F401 (an autouse fixture)
+from loopback import (
+    DropOne,
+    no_leftover_shm,  # noqa: F401 (an autouse fixture)
+    wait_until,
+)
 
 from hil.config import BusConfig, RunConfig
 from hil.errors import TelemetryError
@@ -59,15 +63,6 @@ needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="udp_multicast runs in
 
 def free_port() -> int:
     return loopback.free_port(18000)
-
-
-def wait_until(cond, timeout, step=0.01):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
 
 
 @pytest.fixture(scope="module")
@@ -229,21 +224,6 @@ def logged_run(out, run_id, cfg, c, p, listen, *, roles_connect=None, credential
     assert relay_dir is None or not relay_dir.exists()
     assert "end of run (controller and plant end events)" == reason, reason
     return write_report(logger.path, out), stats
-
-
-class DropOne:
-    """Forwards puts to the real publisher except the `which`-th one (a batch lost on its way)."""
-
-    def __init__(self, real, which):
-        self.real, self.which, self.calls = real, which, 0
-
-    def put(self, payload):
-        self.calls += 1
-        if self.calls != self.which:
-            self.real.put(payload)
-
-    def undeclare(self):
-        self.real.undeclare()
 
 
 VOLATILE = {("recording", "path"), ("recording", "queue_high_water"), ("recording", "logger_memory"),

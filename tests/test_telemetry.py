@@ -20,7 +20,11 @@ import loopback
 import numpy as np
 import pytest
 import zenoh
-from loopback import no_leftover_shm  # noqa: F401 (an autouse fixture)
+from loopback import (
+    DropOne,
+    no_leftover_shm,  # noqa: F401 (an autouse fixture)
+    wait_until,
+)
 
 from hil.config import RunConfig
 from hil.errors import TelemetryError
@@ -102,15 +106,6 @@ def ss_lines(pids) -> list[str]:
 
 needs_ss = pytest.mark.skipif(subprocess.run(["sh", "-c", "command -v ss"], capture_output=True).returncode,
                               reason="ss (iproute2) not installed")
-
-
-def wait_until(cond, timeout, step=0.01):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
 
 
 # -- configuration and codec ------------------------------------------------------------------
@@ -308,21 +303,6 @@ def test_push_cost(endpoint, reference):
 
 
 # -- the logger, in process ------------------------------------------------------------------
-
-class DropOne:
-    """Forwards puts to the real publisher except the `which`-th one."""
-
-    def __init__(self, real, which):
-        self.real, self.which, self.calls = real, which, 0
-
-    def put(self, payload):
-        self.calls += 1
-        if self.calls != self.which:
-            self.real.put(payload)
-
-    def undeclare(self):
-        self.real.undeclare()
-
 
 def _logged_run(tmp_path, endpoint, cfg, c, p, drop_batch=None):
     """c, p through two Publishers into a Logger; `drop_batch`: the controller's n-th batch is

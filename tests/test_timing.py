@@ -30,6 +30,7 @@ Calibrated on this 2-core VM: the figures are in the README's "The timing tests"
 import os
 
 import pytest
+from busrig import NO_ENVELOPE
 
 from hil.config import BusConfig, RunConfig
 from hil.errors import RunError
@@ -53,9 +54,7 @@ PRINTED = ("held", "overruns", "plant_period_jitter_p50_us", "plant_period_jitte
 # VM (25 cycles without a TPDO) would end a run in the envelope's fault stop, and a slow phase of
 # the host a run that holds most of its commands (2026-12-18 12:00 UTC on this VM: 40-100 % held)
 # in the envelope's stop for the runaway that follows (contour error, speed, position limits,
-# within 0.1-0.8 s). The statistics judge the loop over all its cycles instead.
-NO_ENVELOPE = {"stale_cycles": 1_000_000, "contour_error_m": 1e3, "following_error_m": 1e3, "speed_mps": 1e6,
-               "x_range_m": (-1e6, 1e6), "y_range_m": (-1e6, 1e6)}
+# within 0.1-0.8 s). The statistics judge the loop over all its cycles instead (NO_ENVELOPE).
 
 
 def realtime_run(tmp_path, port: int, **kw) -> dict:
