@@ -39,23 +39,12 @@ class Recording:
         return strip_seq(self.rows["plant"], "plant")
 
     def lost_samples(self) -> dict:
-        """Per role: sequence numbers missing between 0 and the last one the role announced
-        (the largest seq seen, or the ``samples`` count of its last event)."""
-        out = {}
-        for role in ROLES:
-            seq = self.rows[role]["seq"]
-            announced = max([int(e.get("samples", 0)) for e in self.events
-                             if e.get("role") == role and isinstance(e.get("samples"), int)] or [0])
-            expected = max(int(seq[-1]) + 1 if seq.size else 0, announced)
-            out[role] = int(expected - seq.size)
-        out["total"] = sum(out[r] for r in ROLES)
-        return out
+        seqs = {r: self.rows[r]["seq"] for r in ROLES}
+        return lost_samples(self.events, {r: int(q[-1]) if q.size else None for r, q in seqs.items()},
+                            {r: int(q.size) for r, q in seqs.items()})
 
     def logger_stats(self) -> dict | None:
-        for e in reversed(self.events):
-            if e.get("kind") == "logger_stats":
-                return e
-        return None
+        return logger_stats(self.events)
 
 
 def _fill(role: str, messages: list[bytes]) -> np.ndarray:
@@ -151,23 +140,33 @@ class Scan:
         return rows
 
     def lost_samples(self) -> dict:
-        """Per role: sequence numbers missing between 0 and the last one the role announced (the
-        largest seq seen, or the ``samples`` count of its last event)."""
-        out = {}
-        for role in ROLES:
-            announced = max([int(e.get("samples", 0)) for e in self.events
-                             if e.get("role") == role and isinstance(e.get("samples"), int)] or [0])
-            last = self.last_seq[role]
-            expected = max(last + 1 if last is not None else 0, announced)
-            out[role] = int(expected - self.counts[role])
-        out["total"] = sum(out[r] for r in ROLES)
-        return out
+        return lost_samples(self.events, self.last_seq, self.counts)
 
     def logger_stats(self) -> dict | None:
-        for e in reversed(self.events):
-            if e.get("kind") == "logger_stats":
-                return e
-        return None
+        return logger_stats(self.events)
+
+
+def lost_samples(events: list[dict], last_seq: dict, counts: dict) -> dict:
+    """Per role: sequence numbers missing between 0 and the last one the role announced (the
+    largest seq seen, or the ``samples`` count of its last event); `last_seq` (None: none seen)
+    and `counts` (samples recorded) by role."""
+    out = {}
+    for role in ROLES:
+        announced = max([int(e.get("samples", 0)) for e in events
+                         if e.get("role") == role and isinstance(e.get("samples"), int)] or [0])
+        last = last_seq[role]
+        expected = max(last + 1 if last is not None else 0, announced)
+        out[role] = int(expected - counts[role])
+    out["total"] = sum(out[r] for r in ROLES)
+    return out
+
+
+def logger_stats(events: list[dict]) -> dict | None:
+    """The logger's own statistics event (the last one), if the recording has it."""
+    for e in reversed(events):
+        if e.get("kind") == "logger_stats":
+            return e
+    return None
 
 
 def _check_magic(path: Path) -> None:
