@@ -183,6 +183,17 @@ def drain_batches(sub, on_bad=None):
                 on_bad()
 
 
+def undeclare_all(entities) -> None:
+    """Undeclare each zenoh subscriber, publisher, token or queryable (None: skipped); one that
+    is already gone with its session is not an error at shutdown."""
+    for obj in entities:
+        if obj is not None:
+            try:
+                obj.undeclare()
+            except Exception:
+                pass
+
+
 def drain_events(sub):
     """The events waiting in a ring-channel subscriber, parsed from JSON (what is not JSON is skipped)."""
     while (s := sub.try_recv()) is not None:

@@ -91,6 +91,7 @@ from hil.telemetry.codec import (
     TELEMETRY_DTYPES,
     info_key,
     parse_key,
+    undeclare_all,
 )
 from hil.telemetry.hub import open_hub
 from hil.telemetry.report import write_report
@@ -654,11 +655,7 @@ class Logger:
             return self.stats()
         self._closed = True
         self._stop.set()
-        for sub in self._subs:
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
+        undeclare_all(self._subs)
         if self._session is not None:
             self._session.close()
         self._close_relay()

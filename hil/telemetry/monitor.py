@@ -30,6 +30,7 @@ from hil.telemetry.codec import (
     events_key,
     info_key,
     parse_key,
+    undeclare_all,
 )
 from hil.telemetry.session import DEFAULT_ENDPOINT, loopback_session
 
@@ -275,11 +276,7 @@ class Monitor:
             self.state.info = query_info(self.session, self.run_id, timeout=0.2)
 
     def close(self) -> None:
-        for sub in (*self._subs.values(), self._events, self._alive):
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
+        undeclare_all((*self._subs.values(), self._events, self._alive))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -25,6 +25,7 @@ from hil.telemetry.codec import (
     events_key,
     info_key,
     json_default,
+    undeclare_all,
 )
 from hil.telemetry.session import open_session
 
@@ -243,12 +244,7 @@ class Publisher:
         except queue.Full:
             pass
         self._sender.join(timeout)
-        for obj in (self._queryable, self._token, self._pub):
-            if obj is not None:
-                try:
-                    obj.undeclare()
-                except Exception:
-                    pass
+        undeclare_all((self._queryable, self._token, self._pub))
 
     def __enter__(self) -> "Publisher":
         return self

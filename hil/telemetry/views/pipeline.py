@@ -18,7 +18,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hil.telemetry.codec import KEY_PREFIX, ROLES, cycles_key, drain_batches, drain_events, events_key
+from hil.telemetry.codec import (
+    KEY_PREFIX,
+    ROLES,
+    cycles_key,
+    drain_batches,
+    drain_events,
+    events_key,
+    undeclare_all,
+)
 from hil.telemetry.views.decimate import BinStream
 
 RING_BATCHES = 256   # per role: 2.56 s of samples at 5 kHz in batches of 50
@@ -202,11 +210,7 @@ class LiveSource:
         return all(self.alive.get(r) is False for r in ROLES)
 
     def close(self) -> None:
-        for sub in (*self._subs.values(), self._events, self._alive):
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
+        undeclare_all((*self._subs.values(), self._events, self._alive))
 
 
 def feed_live(pipeline: Pipeline, source: LiveSource) -> int:
