@@ -111,10 +111,17 @@ class ControllerRole:
                 # SYNC k is due at t0 + k Ts; ticks missed in a stall are skipped, never sent in a burst
                 clock = (NaiveClock(cfg.period) if cfg.clock == "naive"
                          else DeadlineClock(cfg.period, catch_up=cfg.clock == "catchup"))
-                if cfg.pipeline:
-                    self.cyclic.run_pipelined(clock, progress=progress)
-                else:
-                    self.cyclic.run_realtime(clock, progress=progress)
+                # the loop sends the master's heartbeat itself (CyclicMaster._ticks): python-can's
+                # periodic-send thread would take this process's GIL from the loop, and if
+                # preempted on the plant's CPU while holding it, stall the loop for as long
+                self.master.stop_heartbeat()
+                try:
+                    if cfg.pipeline:
+                        self.cyclic.run_pipelined(clock, progress=progress)
+                    else:
+                        self.cyclic.run_realtime(clock, progress=progress)
+                finally:
+                    self.master.start_heartbeat()
             else:
                 self.cyclic.run_lockstep(progress=progress)
             clean = True

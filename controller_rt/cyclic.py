@@ -53,6 +53,10 @@ LOCKSTEP_TPDO_WAIT_S = 0.5
 # wall time, not 0.5 s, where the answers come within a few ms
 LOCKSTEP_TPDO_WAIT_MIN_S = 0.1
 LOCKSTEP_WAIT_FACTOR = 20
+# Communication loss is watched from the first fresh TPDO of the run on: before it, the drives'
+# simulator may still be warming up (its first SYNCs took 300 µs and more on a 2-core VM, and it
+# then needed some 40 cycles to catch up with the grid), and a master waits this long for it
+START_TPDO_WAIT_S = 0.1
 STAMP_WRAP_US = 1 << 32     # 0x1013 is U32 µs: it wraps every 71.6 minutes
 
 
@@ -114,6 +118,7 @@ class CyclicMaster:
         self._stamp_total_us = 0
         self._t_sync_wall = 0.0
         self._stale_run = 0
+        self._fresh_seen = False  # a fresh TPDO has come in this run: communication loss is watched
         self._last_t = 0.0
         self.slow_every = self.slow_us = 0  # a deliberately slow law (timing tests)
         # realtime: the master's heartbeat also goes out from the loop, every `heartbeat_every`
@@ -257,6 +262,7 @@ class CyclicMaster:
         core = self.core
         cmd = core.step(k, sample.enc[0], sample.enc[1], t_ns)
         self._stale_run = 0
+        self._fresh_seen = True
         self.detections.cleared("tpdo_missing")
         self.detections.cleared("tpdo_stale")
         ref = core.ref
@@ -283,11 +289,15 @@ class CyclicMaster:
         self.counts["late_tpdo"] += 1
         self._stale_run += 1
         self.detections.saw("tpdo_missing", k)
-        if self._stale_run > self.limits.stale_cycles:
+        limit = self.limits.stale_cycles
+        if not self._fresh_seen:
+            limit = max(limit, round(START_TPDO_WAIT_S / self.core.Ts))
+        if self._stale_run > limit:
             self.detections.saw("tpdo_lost", k, cycles=self._stale_run)
             self.quick_stop()
-            raise CyclicError(k, f"no fresh TPDO for {self._stale_run} cycles in a row (limit "
-                                 f"{self.limits.stale_cycles}); quick stop sent to every axis")
+            first = "" if self._fresh_seen else " since the run began"
+            raise CyclicError(k, f"no fresh TPDO for {self._stale_run} cycles in a row{first} (limit "
+                                 f"{limit}); quick stop sent to every axis")
         self._send_rpdo(*self._last_cmd)  # the RPDO is cyclic: it goes out, with the last command
 
     def quick_stop(self) -> None:

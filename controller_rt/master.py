@@ -107,7 +107,7 @@ class DriveMaster:
                 self.profile = cs.make_profile(self.profile.name, self.profile.node_ids, stamped=False)
             for node in self.nodes:
                 self._configure(node)
-            self._start_heartbeat()
+            self.start_heartbeat()
             for node in self.nodes:
                 node.nmt.send_command(cia.NMT_START)  # PDOs run from here
             for node in self.nodes:
@@ -338,8 +338,14 @@ class DriveMaster:
         return can.Message(arbitration_id=cia.heartbeat_id(MASTER_NODE_ID), data=[cia.OPERATIONAL],
                            is_extended_id=False)
 
-    def _start_heartbeat(self) -> None:
-        self._heartbeat_task = self.bus.send_periodic(self.heartbeat_message(), self.heartbeat_ms / 1000.0)
+    def start_heartbeat(self) -> None:
+        if self._heartbeat_task is None:
+            self._heartbeat_task = self.bus.send_periodic(self.heartbeat_message(), self.heartbeat_ms / 1000.0)
+
+    def stop_heartbeat(self) -> None:
+        if self._heartbeat_task is not None:
+            self._heartbeat_task.stop()
+            self._heartbeat_task = None
 
     # -- shutdown -----------------------------------------------------------------------------
     def _confirm_disabled(self, timeout: float = None) -> bool:
@@ -400,8 +406,6 @@ class DriveMaster:
         for node in self.nodes:
             self.bus.send(can.Message(arbitration_id=cia.NMT, data=bytes([cia.NMT_STOP, node.id]),
                                       is_extended_id=False))
-        if self._heartbeat_task is not None:
-            self._heartbeat_task.stop()
-            self._heartbeat_task = None
+        self.stop_heartbeat()
         if problems:
             log.warning("shutdown: %s", "; ".join(problems))

@@ -21,6 +21,7 @@ SYNCs' receive timestamps, so timing jitter acts on the physics as it would on a
 """
 from __future__ import annotations
 
+import collections
 import logging
 import struct
 import time
@@ -51,6 +52,7 @@ log = logging.getLogger("hil.plant")
 SYNC_LEAD_S = 30e-6   # realtime: start polling this long before a SYNC is due
 SYNC_LATE_S = 50e-6  # and poll until this long after, then block
 MAX_SYNC_GAP_US = 1_000_000  # a longer gap between two SYNCs is a step of the wall clock
+GRID_CREEP_S = 0.01e-6
 IDLE_S = 0.05  # the longest the loop blocks without a frame
 
 
@@ -83,7 +85,7 @@ class Plant:
         self._fmu = fmu
         self.stop_requested = False
         self.counts = {"late_rpdo": 0, "bad_length": 0, "unknown_cob_id": 0, "sdo_aborts": 0, "syncs_ignored": 0,
-                       "syncs_missed": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
+                       "syncs_missed": 0, "syncs_overtaken": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
                        "sync_timeout": 0}
         self.unknown_ids: set[int] = set()
         self.rows = RecordWriter(Path(cfg.out) / "plant.rec" if cfg.out else None, PLANT_DTYPE)
@@ -103,6 +105,11 @@ class Plant:
         self._enabled = False
         self._rpdo_seen: dict[int, bytes] = {}
         self._last_sync_ts: float | None = None
+        # realtime: the SYNC grid as seen here, t0 + k Ts [s, wall clock]: the earliest a SYNC has
+        # come, less each SYNC's lateness (a SYNC goes out at its grid time or later, never sooner)
+        self._grid_s: float | None = None
+        self._backlog: collections.deque = collections.deque()  # frames read ahead of a SYNC
+        self._overtaken = False  # the SYNC being handled has a newer one queued behind it
         params = cfg.plant_parameter_values()
         self._resolution = params.get("encoder_resolution", ENCODER_RESOLUTION_M)
         # the power stage: the torque demand [‰] (0x6071 + 0x60B2, limited by 0x6072) -> force at
@@ -161,19 +168,25 @@ class Plant:
         spin = 0.0
         anticipate = self.cfg.mode == "realtime" and not in_process
         period = self.cfg.period
+        backlog = self._backlog
         while not self.stop_requested:
             # while a drive watches the master's heartbeat, or its RPDO deadline or SYNC timeout
             # runs, wake at least once a period: a loss is seen within its time plus one period
             idle = min(IDLE_S, period) if self._consumer_seen or self._watch else IDLE_S
-            if anticipate and self._last_sync_ts is not None:
-                # Realtime: sleep until just before the next SYNC is due, then poll for it. That
-                # saves a wake-up (35-50 µs here) in the cycle's critical path, and costs only the
-                # poll window of CPU, which the logger on the same core needs. The receive
-                # timestamps are wall-clock (CLOCK_REALTIME) seconds.
+            if backlog:
+                msg = backlog.popleft()
+            elif anticipate and self._grid_s is not None:
+                # Realtime: sleep on a timer until just before the next SYNC is due on the grid,
+                # then poll for it. Not on the socket: a frame that comes meanwhile (the RPDO) waits
+                # in it and wakes no one, so neither its sender pays for a wake-up (an IPI, 10-20 µs
+                # in this VM) nor this loop (35-50 µs), and the SYNC is read within µs of coming.
+                # The poll window costs CPU the logger on this core needs. Receive timestamps are
+                # wall-clock (CLOCK_REALTIME) seconds.
                 now = time.time()
-                due = self._last_sync_ts + period
+                due = self._grid_s + self.k * period
                 if now < due - SYNC_LEAD_S:
-                    msg = bus.recv(due - SYNC_LEAD_S - now)
+                    time.sleep(due - SYNC_LEAD_S - now)
+                    msg = bus.recv(0.0)
                 else:
                     msg = recv_spin(bus, idle, max(0.0, due + SYNC_LATE_S - now))
             else:
@@ -181,6 +194,12 @@ class Plant:
                 # poll for the next frame of the cycle once the cycle is running; sleep otherwise
                 spin = self.spin_s if msg is not None and msg.arbitration_id in self._cyclic_ids else 0.0
             if msg is not None:
+                if anticipate and msg.arbitration_id == cia.SYNC:
+                    # a plant behind the grid answers only the newest SYNC: the master has given
+                    # up on the older ones (held), and answering them would keep it behind
+                    while (queued := bus.recv(0.0)) is not None:
+                        backlog.append(queued)
+                    self._overtaken = any(m.arbitration_id == cia.SYNC for m in backlog)
                 self.on_frame(msg.arbitration_id, msg.data, msg.timestamp)
             elif self._watch and self._realtime:  # nothing came: the deadlines run on
                 self.check_timers(int(time.time() * 1e6))
@@ -301,6 +320,7 @@ class Plant:
         SO_TIMESTAMPNS on socketcan and hostbus). The FMU integrates exactly to it, so the
         position sent is the position at the time the TPDO says."""
         t_read = time.time()
+        overtaken, self._overtaken = self._overtaken, False
         live = [n for n in self.nodes if n.nmt_state == cia.OPERATIONAL]
         if not live:
             self.counts["syncs_ignored"] += 1
@@ -308,6 +328,11 @@ class Plant:
         k = self.k
         if counter is not None and live[0].values.get((cia.SYNC_COUNTER_OVERFLOW_VALUE, 0), 0) > 1:
             missed = cs.syncs_missed(k, counter)
+            if self._realtime and self._last_sync_ts is not None:
+                # the counter wraps every SYNC_COUNTER_OVERFLOW SYNCs (48 ms at 0.2 ms): a longer
+                # stall of the master shows in the time since the last SYNC only
+                gap = round((timestamp - self._last_sync_ts) / self.cfg.period) - 1
+                missed += cs.SYNC_COUNTER_OVERFLOW * max(0, round((gap - missed) / cs.SYNC_COUNTER_OVERFLOW))
             if missed == cs.SYNC_COUNTER_OVERFLOW - 1 and k > 0:  # the last SYNC again (a duplicate)
                 self.counts["syncs_repeated"] += 1
                 self.detections.saw("sync_repeated", k, episode=False)
@@ -321,6 +346,9 @@ class Plant:
         sync_period = timestamp - self._last_sync_ts if self._last_sync_ts is not None else 0.0
         self._last_sync_ts = timestamp
         if self.cfg.mode == "realtime":
+            grid = timestamp - k * period
+            # creeps 0.01 µs per SYNC (50 ppm) toward the SYNCs: follows a wall clock slewed slower
+            self._grid_s = grid if self._grid_s is None else min(self._grid_s + GRID_CREEP_S, grid)
             t_us = int(round(timestamp * 1e6))
             if self._t0_us is None:
                 self._t0_us = t_us
@@ -349,11 +377,15 @@ class Plant:
         self._latch_us = latch_us
         enc_x, enc_y, x, y, vx, vy, fx, fy = self._outputs
         self._latch(k, latch_us)  # 2: what the drives measured at this SYNC, sent at once
-        tpdo_node = self._tpdo_node
-        for cob_id, data in self.profile.encode_tpdo(self._statuswords(), *self._enc, cs.sync_counter(k), latch_us):
-            if tpdo_node[cob_id].nmt_state == cia.OPERATIONAL:
-                self._send(cob_id, data)
-        t_sent = time.time()
+        if overtaken:  # no TPDO: a newer SYNC is queued (realtime, a plant behind the grid)
+            self.counts["syncs_overtaken"] += 1
+            t_sent = None
+        else:
+            tpdo_node = self._tpdo_node
+            for cob_id, data in self.profile.encode_tpdo(self._statuswords(), *self._enc, cs.sync_counter(k), latch_us):
+                if tpdo_node[cob_id].nmt_state == cia.OPERATIONAL:
+                    self._send(cob_id, data)
+            t_sent = time.time()
         late = False  # 3: the torque received since the last SYNC
         for node in live:
             if node.cycles and not node.rpdo_fresh:
@@ -381,7 +413,7 @@ class Plant:
         n = self.n
         row = PlantRow(k=k, t=latch_us * 1e-6, enc_x=enc_x, enc_y=enc_y, x=x, y=y, vx=vx, vy=vy, force_x=fx,
                        force_y=fy, d_x=d_x, d_y=d_y, torque_x=tx, torque_y=ty, sync_period_s=sync_period,
-                       sync_read_ns=int((t_read - timestamp) * 1e9), sync_to_tpdo_ns=int((t_sent - timestamp) * 1e9),
+                       sync_read_ns=int((t_read - timestamp) * 1e9), sync_to_tpdo_ns=-1 if t_sent is None else int((t_sent - timestamp) * 1e9),
                        rpdo_late=late)
         self.rows.append(row)
         self.n = n + 1

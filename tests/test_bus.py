@@ -151,7 +151,8 @@ def test_heartbeat_loss_faults_the_drive_and_the_controller_stops():
 def test_the_realtime_loop_sends_the_master_heartbeat_itself(monkeypatch):
     """Realtime: the master's heartbeat goes out from the cyclic loop every heartbeat_ms, so a
     periodic-send thread starved of CPU (as the plant's SCHED_FIFO loop starved it for 1 s on this
-    VM) cannot fault the drives. Here that thread is stopped once the drives are enabled; the
+    VM) cannot fault the drives (the loop stops that thread while it runs: one Python thread fewer
+    to take the loop's GIL). Here the thread is stopped from the drives' enabling on; the
     drive's consumer (300 ms: the loop starts ~0.1 s after that) sees a heartbeat every 20 ms
     from the first SYNC on, and the run completes."""
     cfg = RunConfig(profile="fd", mode="realtime", duration=1.0, heartbeat_ms=20, consumer_timeout_ms=300,
@@ -162,7 +163,7 @@ def test_the_realtime_loop_sends_the_master_heartbeat_itself(monkeypatch):
     with Rig(cfg, listen=True) as rig:
         role = ControllerRole(rig.cfg, bus=rig._bus(None), close_bus=True)
         rig.role = role
-        role.run(on_enabled=lambda: role.master._heartbeat_task.stop())
+        role.run(on_enabled=role.master.stop_heartbeat)
         frames = rig.frames()
         node = rig.plant.nodes[0]
     first_sync = next(m.timestamp for m in frames if m.arbitration_id == 0x080)

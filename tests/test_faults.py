@@ -15,6 +15,9 @@ import numpy as np
 import pytest
 from busrig import Rig
 
+from controller_rt.core import ControllerCore
+from controller_rt.cyclic import START_TPDO_WAIT_S, CyclicError, CyclicMaster, _Sample
+from hil.can import schedule as cs
 from hil.cli import main
 from hil.config import BusConfig, EnvelopeLimits, RunConfig
 from hil.errors import ConfigError, RunError
@@ -170,6 +173,35 @@ def test_a_tpdo_missing_for_n_cycles_stops_the_run_with_a_quick_stop():
     assert record["drives_disabled"] and not any(s == "OPERATION_ENABLED" for s in record["drives_end"])
     assert plant.disabled_at["cycle"] >= K0 + STALE  # the quick stop reached the drives
     assert first(record)["reaction_latency_s"] == pytest.approx((plant.disabled_at["cycle"] - K0) * 2e-4)
+
+
+def test_communication_loss_is_watched_from_the_first_fresh_tpdo_of_the_run():
+    """Before the first fresh TPDO the master waits START_TPDO_WAIT_S (0.1 s: 500 cycles at 0.2 ms)
+    for a drive simulator that is still warming up; from it on, N + 1 held cycles in a row stop
+    the run. A master that watched from cycle 0 would have stopped at cycle N."""
+    sent = []
+
+    class Bus:
+        def send(self, msg):
+            sent.append(msg.arbitration_id)
+
+    def master():
+        return CyclicMaster(Bus(), cs.make_profile("fd", None), ControllerCore("arc", "circle", 2e-4), cycles=None)
+
+    waiting = master()
+    start = round(START_TPDO_WAIT_S / 2e-4)
+    assert start == 500 > STALE
+    for k in range(start):
+        waiting._held(k)  # the RPDO goes out with the last command each time
+    with pytest.raises(CyclicError, match=f"no fresh TPDO for {start + 1} cycles in a row since the run began"):
+        waiting._held(start)
+    assert waiting.counts["late_tpdo"] == start + 1
+    watched = master()
+    watched._command(0, _Sample(), 0)
+    for k in range(1, STALE + 1):
+        watched._held(k)
+    with pytest.raises(CyclicError, match=rf"no fresh TPDO for {STALE + 1} cycles in a row \(limit {STALE}\)"):
+        watched._held(STALE + 1)
 
 
 def test_delayed_tpdos_arrive_stale_and_are_not_used():

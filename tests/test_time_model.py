@@ -3,7 +3,9 @@ instant, the controller works at the real sample times, TPDOs are matched to the
 envelope stops a run that leaves it, and the realtime verdict judges what it should."""
 import struct
 import time
+import uuid
 
+import can
 import numpy as np
 import pytest
 from busrig import Rig
@@ -12,12 +14,14 @@ from controller_rt.core import ControllerCore
 from controller_rt.cyclic import EnvelopeStop
 from hil.can import cia
 from hil.can import schedule as cs
-from hil.config import RunConfig
+from hil.can.bus import open_bus
+from hil.config import BusConfig, RunConfig
 from hil.experiments.reference import run_reference
 from hil.record import CONTROLLER_DTYPE, PLANT_DTYPE
 from hil.rt.verdict import BUDGETS, judge, realtime_figures
 from plant_fmu.cia402 import State
 from plant_fmu.fmu import GantryFMU
+from plant_fmu.plant import Plant
 
 
 def test_the_law_differentiates_over_the_real_interval():
@@ -196,3 +200,54 @@ def test_the_stall_budget_is_two_periods_where_that_is_longer_than_2_ms():
     c, p = _records(300, period_s=0.01, skip=(100, 101))
     valid, reasons = judge(realtime_figures(c, p, 0.01))
     assert not valid and any(r.startswith("longest stall 30.00 ms, budget 20.00 ms") for r in reasons)
+
+
+def test_a_plant_behind_the_grid_answers_only_the_newest_sync(tmp_path):
+    """Realtime over a transport of processes (hostbus): three SYNCs wait in the plant's socket
+    when it reads the first. It answers only the third (the master holds on the older two, and
+    answering them would keep the plant behind); each SYNC still moves the physics and gets its
+    row, and the two overtaken ones are counted, with no TPDO time (-1)."""
+    channel = f"overtake-{uuid.uuid4().hex[:8]}"
+    cfg = RunConfig(profile="fd", mode="realtime", duration=0.01, out=str(tmp_path), telemetry_hub=None,
+                    bus=BusConfig(interface="hostbus", channel=channel).to_dict()).validate()
+    master = open_bus(BusConfig(**cfg.bus))
+    plant = Plant(cfg, bus=open_bus(BusConfig(**cfg.bus)))
+    try:
+        plant.open()
+        node = plant.nodes[0]
+        node.nmt_state = cia.OPERATIONAL
+        node.values[(cia.SYNC_COUNTER_OVERFLOW_VALUE, 0)] = cs.SYNC_COUNTER_OVERFLOW
+        node.stamped = True
+        plant.profile = cs.make_profile("fd", None, stamped=True)
+        while master.recv(0.05) is not None:  # the boot-up message
+            pass
+        for k in range(3):
+            master.send(can.Message(arbitration_id=cia.SYNC, data=[cs.sync_counter(k)], is_extended_id=False))
+        with pytest.raises(TimeoutError):
+            plant.serve(timeout=0.05)
+        tpdos = []
+        while (msg := master.recv(0.05)) is not None:
+            if msg.arbitration_id == 0x181:
+                tpdos.append(plant.profile.decode_tpdo(0x181, msg.data))
+        rows = plant.record()
+    finally:
+        plant.close()
+        master.shutdown()
+    assert [t.counter for t in tpdos] == [cs.sync_counter(2)]
+    assert plant.counts["syncs_overtaken"] == 2
+    assert rows["k"].tolist() == [0, 1, 2] and rows["sync_to_tpdo_ns"].tolist()[:2] == [-1, -1]
+    assert rows["sync_to_tpdo_ns"][2] > 0 and rows["t"][2] > rows["t"][0]
+
+
+def test_a_stall_longer_than_the_sync_counter_wraps_keeps_the_plant_on_the_grid(tmp_path):
+    """The SYNC counter wraps every 240 SYNCs (48 ms at 0.2 ms). After a 51.4 ms stall of the
+    master (seen on this VM) the counter alone says 16 SYNCs were missed; the time since the last
+    SYNC says 256, and the plant's cycle index follows the grid, so its rows still join the
+    controller's on k."""
+    cfg = RunConfig(profile="fd", mode="realtime", duration=0.01)
+    with Rig(cfg) as rig:
+        plant, node = _plant_ready(rig)
+        for k in (0, 1, 258, 259):
+            plant.on_sync(1000.0 + k * 2e-4 + 3e-6 * (k % 2), cs.sync_counter(k))
+        rows = plant.record()
+    assert rows["k"].tolist() == [0, 1, 258, 259] and plant.counts["syncs_missed"] == 256

@@ -152,7 +152,8 @@ class TimingAccumulator:
     def _add_parts(self, rows: np.ndarray, keep) -> None:
         for name, field in PARTS.items():
             if field in (rows.dtype.names or ()):
-                self.parts[name].add(rows[field][keep].astype(np.float64) / 1e3)
+                v = rows[field][keep]
+                self.parts[name].add(v[v >= 0].astype(np.float64) / 1e3)  # -1: no TPDO (overtaken)
 
     def figures(self) -> dict:
         out: dict = {"cycles": self.n, "period_s": self.period_s}
