@@ -57,10 +57,11 @@ def task_matrices(alpha: float, alpha_dot: float, alpha_ddot: float):
     """
     s, c = math.sin(alpha), math.cos(alpha)
     T = ((-s, c), (c, s))
-    R = ((-c, -s), (-s, c))
-    Td = tuple(tuple(alpha_dot * r for r in row) for row in R)
+    # R = ((-c, -s), (-s, c)), written out: this runs every 0.2 ms cycle
+    Td = ((alpha_dot * -c, alpha_dot * -s), (alpha_dot * -s, alpha_dot * c))
     a2 = alpha_dot * alpha_dot
-    Tdd = tuple(tuple(alpha_ddot * R[i][j] - a2 * T[i][j] for j in range(2)) for i in range(2))
+    Tdd = ((alpha_ddot * -c - a2 * -s, alpha_ddot * -s - a2 * c),
+           (alpha_ddot * -s - a2 * c, alpha_ddot * c - a2 * s))
     return T, Td, Tdd
 
 

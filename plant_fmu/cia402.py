@@ -229,6 +229,8 @@ class Cia402Drive:
         """Apply a controlword (0x6040); return the transition number taken, or None."""
         controlword = int(controlword) & 0xFFFF
         previous, self.controlword = self.controlword, controlword
+        if controlword == previous and self.state is State.OPERATION_ENABLED:
+            return None  # the cyclic case: the same command again takes no transition (and no edge)
         command = decode_command(controlword, previous)
         if command is None:
             return None

@@ -18,13 +18,19 @@ a SYNC lost shows in the counter).
 
 Lockstep mode advances the FMU by the nominal period; realtime mode by the time between the
 SYNCs' receive timestamps, so timing jitter acts on the physics as it would on a machine.
+Realtime also steps the FMU ahead, right after a SYNC, to the grid's time of the next one (the
+earliest it can come); at that SYNC the position is carried on from there to its receive time
+for the TPDO, which goes out at once, and only then does the FMU step on to that time exactly
+(`_step_ahead`, `_extrapolated`): the physics leaves the SYNC-to-TPDO path.
 """
 from __future__ import annotations
 
 import collections
 import logging
+import math
 import struct
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import can
@@ -56,6 +62,43 @@ GRID_CREEP_S = 0.01e-6
 IDLE_S = 0.05  # the longest the loop blocks without a frame
 
 
+WARM_UP_SYNCS = 64
+
+
+class _NoBus:
+    """The scratch plant's bus (warm_up): what it sends goes nowhere, nothing comes."""
+
+    channel_info = "no bus"
+
+    def send(self, msg, timeout=None) -> None:
+        pass
+
+    def recv(self, timeout=None):
+        return None
+
+    def shutdown(self) -> None:
+        pass
+
+
+def warm_up(cfg: RunConfig, syncs: int = WARM_UP_SYNCS) -> None:
+    """Realtime: run the cyclic path (SYNC, RPDO) on a scratch plant of the same drives, with its
+    own FMU and no bus, record or telemetry, so that the run's first SYNCs find the interpreter's
+    code specialised and the caches warm. A cold plant took 300 µs and more for each of its first
+    SYNCs on this VM, and one that starts a millisecond behind the grid may not catch up."""
+    scratch = Plant(replace(cfg, out=None, telemetry_connect=None, faults=[], plant_cpu=None), bus=_NoBus())
+    scratch.open_scratch()
+    try:
+        for node in scratch.nodes:
+            node.nmt_state = cia.OPERATIONAL
+        t0, period = time.time() + 3600.0, cfg.period  # in the future: it steps ahead as in a run
+        for k in range(syncs):
+            for cob_id, data in scratch.profile.encode_rpdo(cia.CONTROLWORD_ENABLE_OPERATION, 0, 0):
+                scratch.on_frame(cob_id, data, t0 + k * period - period / 4)
+            scratch.on_frame(cia.SYNC, bytes([cs.sync_counter(k)]), t0 + k * period)
+    finally:
+        scratch.close()
+
+
 class Plant:
     def __init__(self, cfg: RunConfig, bus=None, fmu=None, exit_on_stop: bool = True):
         self.cfg = cfg
@@ -70,6 +113,7 @@ class Plant:
             self.nodes = [DriveNode(n, (a,), (axes[a],)) for a, n in enumerate(self.profile.node_ids)]
         self.by_id = {n.node_id: n for n in self.nodes}
         self._tpdo_node = {cia.tpdo1_id(n.node_id): n for n in self.nodes}
+        self._tpdo_msgs: dict[int, can.Message] = {}
         self.axis_node = {}  # gantry axis -> (node, local axis)
         for node in self.nodes:
             for local, axis in enumerate(node.axes):
@@ -110,6 +154,8 @@ class Plant:
         self._grid_s: float | None = None
         self._backlog: collections.deque = collections.deque()  # frames read ahead of a SYNC
         self._overtaken = False  # the SYNC being handled has a newer one queued behind it
+        self._spec = None  # realtime: (µs, outputs, outputs before, step µs) of the FMU stepped ahead
+        self._fmu_us = 0   # realtime: the FMU's time on the latch clock [µs]
         params = cfg.plant_parameter_values()
         self._resolution = params.get("encoder_resolution", ENCODER_RESOLUTION_M)
         # the power stage: the torque demand [‰] (0x6071 + 0x60B2, limited by 0x6072) -> force at
@@ -128,6 +174,13 @@ class Plant:
         self._late_events = 0
 
     # -- set-up --------------------------------------------------------------------------------
+    def open_scratch(self) -> None:
+        """The FMU and the latched state only (warm_up's plant)."""
+        self.fmu_path = resolve_fmu(self.cfg)
+        self._fmu = GantryFMU(self.fmu_path, parameters=self.cfg.plant_parameter_values())
+        self._outputs = self._fmu.read()
+        self._latch()
+
     def open(self) -> None:
         if self._fmu is None:
             self.fmu_path = resolve_fmu(self.cfg)
@@ -144,6 +197,8 @@ class Plant:
             helpers_off_loop_cpu(self.cfg, self.cfg.plant_cpu)
             self.telemetry = RoleTelemetry(self.cfg, "plant")
             self.publish = self.telemetry.push
+        if self._realtime:
+            warm_up(self.cfg)
         for node in self.nodes:
             self._send(cia.heartbeat_id(node.node_id), bytes([cia.BOOTUP]))
 
@@ -369,23 +424,40 @@ class Plant:
         if self.faults:
             self.faults.at_sync(self, k)
         fmu = self._fmu
+        spec, self._spec = self._spec, None
         if self._stepped_from is not None:  # 1: the interval since the last SYNC
-            fmu.set_inputs(*self._inputs)
-            fmu.do_step(dt)
-            self._outputs = fmu.read()
+            if spec is not None:  # stepped ahead to the grid's time of this SYNC: from there to it
+                self._outputs = self._extrapolated(spec, latch_us)
+            else:
+                fmu.set_inputs(*self._inputs)
+                if not self._realtime:
+                    fmu.do_step(dt)
+                elif latch_us > self._fmu_us:  # (not after a SYNC earlier than the grid: it is there)
+                    fmu.do_step((latch_us - self._fmu_us) * 1e-6)
+                    self._fmu_us = latch_us
+                self._outputs = fmu.read()
         self._stepped_from = latch_us
         self._latch_us = latch_us
-        enc_x, enc_y, x, y, vx, vy, fx, fy = self._outputs
         self._latch(k, latch_us)  # 2: what the drives measured at this SYNC, sent at once
         if overtaken:  # no TPDO: a newer SYNC is queued (realtime, a plant behind the grid)
             self.counts["syncs_overtaken"] += 1
             t_sent = None
         else:
-            tpdo_node = self._tpdo_node
+            tpdo_node, msgs, send = self._tpdo_node, self._tpdo_msgs, self._bus.send
             for cob_id, data in self.profile.encode_tpdo(self._statuswords(), *self._enc, cs.sync_counter(k), latch_us):
                 if tpdo_node[cob_id].nmt_state == cia.OPERATIONAL:
-                    self._send(cob_id, data)
+                    msg = msgs.get(cob_id)
+                    if msg is None or len(msg.data) != len(data):  # one per COB-ID: only its data changes
+                        msg = msgs[cob_id] = self._message(cob_id, data)
+                    else:
+                        msg.data = data
+                    send(msg)
             t_sent = time.time()
+        if spec is not None and latch_us > spec[0]:  # the FMU exactly to this SYNC, the TPDO out
+            fmu.do_step((latch_us - spec[0]) * 1e-6)
+            self._outputs = fmu.read()
+            self._fmu_us = latch_us
+        enc_x, enc_y, x, y, vx, vy, fx, fy = self._outputs
         late = False  # 3: the torque received since the last SYNC
         for node in live:
             if node.cycles and not node.rpdo_fresh:
@@ -410,6 +482,8 @@ class Plant:
         for node in self.nodes:
             node.complete_quick_stop()
         self._note_enabled(k)
+        if self._realtime and not self.faults and self._grid_s is not None:
+            self._step_ahead(k + 1)
         n = self.n
         row = PlantRow(k=k, t=latch_us * 1e-6, enc_x=enc_x, enc_y=enc_y, x=x, y=y, vx=vx, vy=vy, force_x=fx,
                        force_y=fy, d_x=d_x, d_y=d_y, torque_x=tx, torque_y=ty, sync_period_s=sync_period,
@@ -420,6 +494,40 @@ class Plant:
         if self.publish is not None:
             self.publish(row)
         self.k = k + 1
+
+    # -- stepping ahead (realtime) ----------------------------------------------------------------
+    def _step_ahead(self, k_next: int) -> None:
+        """Step the FMU, with the inputs just applied, to the grid's time of SYNC k_next, the
+        earliest it can come: the interval's physics then leaves the path from that SYNC to its
+        TPDO. Skipped when that time has passed (the plant is behind: the work would only be
+        added to its cycle), or is off by more than two periods (a step of the wall clock)."""
+        due_s = self._grid_s + k_next * self.cfg.period
+        if time.time() >= due_s:  # behind: the SYNC may be waiting already; no time to gain
+            return
+        due_us = int(round(due_s * 1e6)) - self._t0_us
+        h_us = due_us - self._fmu_us
+        if not 0 < h_us <= 2 * self._period_us:
+            return
+        fmu = self._fmu
+        before = self._outputs
+        fmu.set_inputs(*self._inputs)
+        fmu.do_step(h_us * 1e-6)
+        self._spec = (due_us, fmu.read(), before, h_us)
+        self._fmu_us = due_us
+
+    def _extrapolated(self, spec, latch_us: int) -> tuple:
+        """The outputs at latch_us from those at the grid's time (spec[0]): position and speed
+        carried on at the interval's mean acceleration (0.1 nm at 20 µs and 0.5 m/s²), encoder
+        counts rounded as the FMU rounds them (gantry_model.c: floor(q / res + 0.5))."""
+        due_us, out, before, h_us = spec
+        e = (latch_us - due_us) * 1e-6
+        if e == 0:
+            return out
+        enc_x, enc_y, x, y, vx, vy, fx, fy = out
+        ax, ay = (vx - before[4]) / (h_us * 1e-6), (vy - before[5]) / (h_us * 1e-6)
+        x, y = x + (vx + 0.5 * ax * e) * e, y + (vy + 0.5 * ay * e) * e
+        res = self._resolution
+        return (math.floor(x / res + 0.5), math.floor(y / res + 0.5), x, y, vx + ax * e, vy + ay * e, fx, fy)
 
     # -- helpers -------------------------------------------------------------------------------
     def _latch(self, k: int = 0, latch_us: int = 0) -> None:
@@ -434,9 +542,11 @@ class Plant:
         for node in self.nodes:
             node.stamp_us, node.sync_counter = latch_us, cs.sync_counter(k)
 
-    def _statuswords(self):
-        words = [self.axis_node[a][0].statuswords()[self.axis_node[a][1]] for a in (0, 1)]
-        return tuple(words)
+    def _statuswords(self) -> tuple[int, int]:
+        """(x, y): each node's statuswords once (a node of both axes gives both)."""
+        (node_x, local_x), (node_y, local_y) = self.axis_node[0], self.axis_node[1]
+        words_x = node_x.statuswords()
+        return words_x[local_x], (words_x if node_y is node_x else node_y.statuswords())[local_y]
 
     # -- what faults act on ------------------------------------------------------------------
     def latched_counts(self) -> tuple[int, int]:
@@ -494,10 +604,13 @@ class Plant:
         node, local = self.axis_node[axis]
         return node.applied_torque(local)
 
-    def _send(self, cob_id: int, data: bytes) -> None:
+    @staticmethod
+    def _message(cob_id: int, data: bytes) -> can.Message:
+        return can.Message(arbitration_id=cob_id, data=data, is_extended_id=False, is_fd=len(data) > 8,
+                           bitrate_switch=len(data) > 8)
 
-        self._bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False,
-                                   is_fd=len(data) > 8, bitrate_switch=len(data) > 8))
+    def _send(self, cob_id: int, data: bytes) -> None:
+        self._bus.send(self._message(cob_id, data))
 
     def comm_error(self, node: DriveNode, err: CommError) -> None:
         """A communication error in the drive: its EMCY (always) and each axis's reaction by its

@@ -19,7 +19,7 @@ from hil.config import BusConfig, RunConfig
 from hil.experiments.reference import run_reference
 from hil.record import CONTROLLER_DTYPE, PLANT_DTYPE
 from hil.rt.verdict import BUDGETS, judge, realtime_figures
-from plant_fmu.cia402 import State
+from plant_fmu.cia402 import MODE_CST, State
 from plant_fmu.fmu import GantryFMU
 from plant_fmu.plant import Plant
 
@@ -164,6 +164,10 @@ def test_the_verdict_judges_skips_bursts_and_overruns():
     assert fig["plant_period_jitter_p99_us"] > 150 and fig["skipped_ticks"] == 0
     assert 500 < fig["plant_lateness_p99_us"] < 2000  # the bursts (2 % of the SYNCs) went out 0.2-2 ms late
     c, p = _records(20_000)
+    p["t"] *= 1.14  # a loop that never catches up: 14 % slower than its grid (as a catch-up loop
+    fig = realtime_figures(c, p, 2e-4)  # did in a slow hour); its lateness leaves the histogram
+    assert fig["grid_drift_ppm"] > 100_000 and fig["plant_lateness_p99_us"] >= 100_000
+    c, p = _records(20_000)
     c["compute_ns"][::5] = 300_000  # a loop whose own work takes 300 µs in every 5th cycle
     assert realtime_figures(c, p, 2e-4)["compute_p90_us"] >= 300
     c, p = _records(20_000)
@@ -251,3 +255,42 @@ def test_a_stall_longer_than_the_sync_counter_wraps_keeps_the_plant_on_the_grid(
             plant.on_sync(1000.0 + k * 2e-4 + 3e-6 * (k % 2), cs.sync_counter(k))
         rows = plant.record()
     assert rows["k"].tolist() == [0, 1, 258, 259] and plant.counts["syncs_missed"] == 256
+
+
+def test_stepped_ahead_the_plant_still_latches_the_position_at_each_sync_instant():
+    """Realtime: after each SYNC the plant steps the FMU ahead to the grid's time of the next one
+    (its earliest), so that the physics leaves the SYNC-to-TPDO path. SYNCs come 0-40 µs after
+    their grid time, the gantry under full torque for 1 s: the TPDO's counts, carried on
+    from the grid's time, are within one count of the FMU's at the latch time, and the recorded
+    state is the FMU's at that time, as one step per interval gives it (to 1 nm)."""
+    cfg = RunConfig(profile="fd", mode="realtime", duration=0.01)
+    late_us = [0, 25, 40, 3, 0, 31, 12, 40, 7, 19] * 500
+    # SYNCs in the future: the plant steps ahead only while the next SYNC is not yet due
+    times = time.time() + 60.0 + np.arange(len(late_us)) * 2e-4 + np.array(late_us) * 1e-6
+    torque = 1000  # ‰ of rated, both axes
+    with Rig(cfg, listen=True) as rig:
+        plant, node = _plant_ready(rig)
+        for d in node.cia402:
+            d.state, d.mode_of_operation_display = State.OPERATION_ENABLED, MODE_CST
+        node.target_torque = [torque, -torque]
+        for k, ts in enumerate(times):
+            plant.on_sync(ts, cs.sync_counter(k))
+        frames = [m for m in rig.frames() if m.arbitration_id == 0x181]
+        rows = plant.record()
+    fd = cs.make_profile("fd", stamped=True)
+    sent = np.array([fd.decode_tpdo(0x181, m.data).position for m in frames])
+    stamps_us = np.array([int(round(t * 1e6)) for t in times]) - int(round(times[0] * 1e6))  # as the plant
+    with GantryFMU(plant.fmu_path, parameters=cfg.plant_parameter_values()) as fmu:
+        exact = [fmu.read()]
+        volts = [torque * v for v in plant._volts_per_code]
+        for dt in np.diff(stamps_us) * 1e-6:  # the torque in force from SYNC 0 on
+            fmu.set_inputs(volts[0], -volts[1], 0.0, 0.0)
+            fmu.do_step(dt)
+            exact.append(fmu.read())
+    exact = np.array(exact)
+    assert abs(exact[-1, 4]) > 0.02  # 40 µs late: 0.8 µm further, 1.6 counts
+    assert np.abs(sent - exact[:, :2]).max() <= 1
+    assert np.mean(sent == exact[:, :2]) > 0.99
+    # two steps per interval (ahead, then on to the SYNC) instead of one: the solver's rounding
+    np.testing.assert_allclose(rows["x"], exact[:, 2], rtol=0, atol=1e-9)  # 1 nm: 1/500 of a count
+    np.testing.assert_allclose(rows["vy"], exact[:, 5], rtol=0, atol=1e-9)

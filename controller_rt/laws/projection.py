@@ -20,7 +20,10 @@ def adapt(theta_hat, Gamma, tau, Ts, theta_min, theta_max):
     overshoot a bound by at most Ts*|Gamma tau|; clipping to the bound is the discrete-time
     counterpart and keeps P4 exactly.
     """
-    rate = proj(theta_hat, [g * t for g, t in zip(Gamma, tau)], theta_min, theta_max)
-    return tuple(
-        min(hi, max(lo, th + Ts * r)) for th, r, lo, hi in zip(theta_hat, rate, theta_min, theta_max)
-    )
+    out = []
+    for th, g, t, lo, hi in zip(theta_hat, Gamma, tau, theta_min, theta_max):
+        r = g * t
+        if (th >= hi and r > 0.0) or (th <= lo and r < 0.0):  # proj, eq. (15)
+            r = 0.0
+        out.append(min(hi, max(lo, th + Ts * r)))
+    return tuple(out)

@@ -53,6 +53,7 @@ class Hist:
     def __init__(self, width: float, top: float):
         self.width = width
         self.counts = np.zeros(int(round(top / width)) + 1, np.int64)
+        self.top = (self.counts.size - 1) * width  # the last bin's value: at or beyond the range
         self.n = 0
         self.max = None
 
@@ -185,7 +186,11 @@ class TimingAccumulator:
         if self.lateness.n:
             # how much later than the median SYNC the latest 1 % came: a loop that skips a missed
             # tick never sends a SYNC more than a period late; one that catches up in a burst does
-            out["plant_lateness_p99_us"] = self.lateness.percentile(99) - self.lateness.percentile(50)
+            p99, p50 = self.lateness.percentile(99), self.lateness.percentile(50)
+            # beyond the histogram's range (100 ms off the first SYNC's lateness, a loop drifting
+            # off its grid) both may sit in the last bin: the figure is then at least the range
+            censored = p99 >= self.lateness.top
+            out["plant_lateness_p99_us"] = max(p99 - p50, LATENESS_OFFSET_US) if censored else p99 - p50
         n, sx, sy, sxx, sxy = self._grid
         den = n * sxx - sx * sx
         if n > 2 and den > 0:
