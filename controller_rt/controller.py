@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import logging
-import math
 import sys
 from pathlib import Path
 
@@ -51,10 +50,9 @@ class ControllerRole:
         helpers_off_loop_cpu(cfg, cfg.controller_cpu)
         self.telemetry = RoleTelemetry(cfg, "controller")
         # polling pays across processes; between threads of one process it only fights for the GIL.
-        # Realtime: the TPDO wait polls, on the loop's own CPU, up to its deadline (after a sleep
-        # that ends shortly before the TPDOs usually come: CyclicMaster.run_realtime)
-        spin_s = 0.0 if self.bus_config.in_process else (
-            math.inf if cfg.mode == "realtime" else cfg.poll_us * 1e-6)
+        # (Realtime: polling for the TPDO, after a sleep that ended shortly before it usually came,
+        # read it 7 µs sooner but skipped 2-20 times more ticks: 2026-12-18, interleaved runs)
+        spin_s = 0.0 if self.bus_config.in_process else cfg.poll_us * 1e-6
         self.cyclic = CyclicMaster(self.bus, self.profile, self.core, cfg.cycles, spin_s=spin_s,
                                    record_path=Path(cfg.out) / "controller.rec" if cfg.out and not dry_run else None,
                                    publish=self.telemetry.push,

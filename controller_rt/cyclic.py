@@ -57,7 +57,6 @@ LOCKSTEP_WAIT_FACTOR = 20
 # simulator may still be warming up (its first SYNCs took 300 µs and more on a 2-core VM, and it
 # then needed some 40 cycles to catch up with the grid), and a master waits this long for it
 START_TPDO_WAIT_S = 0.1
-TPDO_WAKE_EARLY = 0.7  # realtime: the TPDO wait sleeps until 0.7 x the TPDOs' usual time after SYNC
 STAMP_WRAP_US = 1 << 32     # 0x1013 is U32 µs: it wraps every 71.6 minutes
 
 
@@ -218,14 +217,10 @@ class CyclicMaster:
                 self.quick_stop()
                 raise CyclicError(k, f"a drive reports FAULT (statusword 0x{w:04X}); quick stop sent to every axis")
 
-    def _collect(self, k: int, deadline_ns: int, wake_ns: int = 0) -> _Sample | None:
-        """The TPDOs that answer SYNC k, by deadline_ns; None if they were not all in by then.
-        Realtime: sleeps (on a timer, not the socket) until wake_ns, then polls."""
+    def _collect(self, k: int, deadline_ns: int) -> _Sample | None:
+        """The TPDOs that answer SYNC k, by deadline_ns; None if they were not all in by then."""
         sample = _Sample()
         bus, ids, decode = self.bus, self.tpdo_ids, self.profile.decode_tpdo
-        rest = wake_ns - time.monotonic_ns()
-        if rest > 0:
-            time.sleep(rest * 1e-9)
         candidates = ((k, self._t_sync_wall),)
         while len(sample.nodes) < self._n_tpdo:
             left = (deadline_ns - time.monotonic_ns()) / 1e9
@@ -391,20 +386,14 @@ class CyclicMaster:
         cmd = (0, 0)
         core = self.core
         self._last_sync_ns = 0
-        lead_ns = 0.0  # when the TPDOs come after the SYNC, smoothed
         for i, k, wake, deadline in self._ticks(clock, progress, progress_every):
             t_sync = self._send_sync(k)
-            # the wait: asleep until shortly before the TPDOs are due, then polling. Blocked in the
-            # socket the loop paid a wake-up (39 µs median on this VM), polling all the way it
-            # left the CPU no time for its telemetry sender
-            wake_at = t_sync + int(TPDO_WAKE_EARLY * lead_ns) if self.spin_s else 0
-            sample = self._collect(k, deadline - COMPUTE_GUARD_NS, wake_at)
+            sample = self._collect(k, deadline - COMPUTE_GUARD_NS)
             t0 = time.monotonic_ns()
             tpdo = (0, 0)
             if sample is not None:
                 cmd = self._command(k, sample, self._sample_time_ns(sample, t_sync))
                 tpdo = self._tpdo_times(sample, t_sync, self._t_sync_wall, t0)  # after the RPDO is out
-                lead_ns += (tpdo[0] - lead_ns) / 16
                 t = self._last_t = core.t
                 self._last_sync_ns = t_sync
             else:

@@ -412,6 +412,7 @@ class Plant:
                 # the wall clock stepped: this SYNC counts as one nominal period after the last
                 latch_us = self._latch_us + self._period_us
                 self._t0_us = t_us - latch_us
+                self._grid_s = grid
             dt = (latch_us - self._latch_us) * 1e-6
         else:
             latch_us = k * self._period_us
@@ -426,7 +427,11 @@ class Plant:
         fmu = self._fmu
         spec, self._spec = self._spec, None
         if self._stepped_from is not None:  # 1: the interval since the last SYNC
-            if spec is not None:  # stepped ahead to the grid's time of this SYNC: from there to it
+            if spec is not None and latch_us - spec[0] > self._period_us:  # ticks skipped: step, exactly
+                fmu.do_step((latch_us - spec[0]) * 1e-6)
+                self._outputs = fmu.read()
+                self._fmu_us, spec = latch_us, None
+            elif spec is not None:  # stepped ahead to the grid's time of this SYNC: from there to it
                 self._outputs = self._extrapolated(spec, latch_us)
             else:
                 fmu.set_inputs(*self._inputs)

@@ -262,21 +262,25 @@ def test_stepped_ahead_the_plant_still_latches_the_position_at_each_sync_instant
     (its earliest), so that the physics leaves the SYNC-to-TPDO path. SYNCs come 0-40 µs after
     their grid time, the gantry under full torque for 1 s: the TPDO's counts, carried on
     from the grid's time, are within one count of the FMU's at the latch time, and the recorded
-    state is the FMU's at that time, as one step per interval gives it (to 1 nm)."""
+    state is the FMU's at that time, as one step per interval gives it (to 1 nm). After ticks
+    the master skipped (two every 700, and 249 at once: a 50 ms stall), the plant steps to the
+    SYNC exactly instead of carrying the position on that far."""
     cfg = RunConfig(profile="fd", mode="realtime", duration=0.01)
-    late_us = [0, 25, 40, 3, 0, 31, 12, 40, 7, 19] * 500
+    late_us = np.array([0, 25, 40, 3, 0, 31, 12, 40, 7, 19] * 500)
+    ks = np.array([k for k in range(late_us.size) if k % 700 not in (1, 2) and not 2000 < k < 2250])
     # SYNCs in the future: the plant steps ahead only while the next SYNC is not yet due
-    times = time.time() + 60.0 + np.arange(len(late_us)) * 2e-4 + np.array(late_us) * 1e-6
+    times = time.time() + 60.0 + ks * 2e-4 + late_us[ks] * 1e-6
     torque = 1000  # ‰ of rated, both axes
     with Rig(cfg, listen=True) as rig:
         plant, node = _plant_ready(rig)
         for d in node.cia402:
             d.state, d.mode_of_operation_display = State.OPERATION_ENABLED, MODE_CST
         node.target_torque = [torque, -torque]
-        for k, ts in enumerate(times):
-            plant.on_sync(ts, cs.sync_counter(k))
+        for k, ts in zip(ks, times):
+            plant.on_sync(ts, cs.sync_counter(int(k)))
         frames = [m for m in rig.frames() if m.arbitration_id == 0x181]
         rows = plant.record()
+    assert rows["k"].tolist() == ks.tolist()
     fd = cs.make_profile("fd", stamped=True)
     sent = np.array([fd.decode_tpdo(0x181, m.data).position for m in frames])
     stamps_us = np.array([int(round(t * 1e6)) for t in times]) - int(round(times[0] * 1e6))  # as the plant

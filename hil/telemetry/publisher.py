@@ -162,6 +162,9 @@ class Publisher:
                     self._pool.append(buf)
             finally:
                 self._queue.task_done()
+            # hand the GIL over between items: with a backlog, get() does not block, and the loop
+            # this thread shares a CPU with (above it) would wait up to the switch interval for it
+            time.sleep(0)
 
     def flush_partial(self, timeout: float) -> bool:
         """Hand the partial batch to the sender, waiting up to `timeout` for room (not for the
