@@ -1,5 +1,6 @@
 """`hil reference`: the in-process closed loop that every bus path is checked against."""
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -11,8 +12,10 @@ import pytest
 
 from hil.can.schedule import torque_to_volts
 from hil.cli import main
+from hil.config import RunConfig
 from hil.drives import PRESETS
-from hil.record import load_cycles
+from hil.experiments.reference import Interrupted, stream_reference
+from hil.record import RecordWriter, load_cycles
 
 ROOT = Path(__file__).resolve().parents[1]
 CONTRACT = ["ec_rms_um", "ec_max_um", "u_rms_V", "true_ec_rms_um", "true_ec_max_um",
@@ -120,3 +123,23 @@ def test_rows_are_built_by_name_in_the_dtype_order():
             helper(**{k: v for k, v in values.items() if k != "k"})
         with pytest.raises(TypeError):
             helper(**values, no_such_field=0)
+
+
+def test_a_ctrl_c_just_after_a_chunk_is_written_keeps_the_record_and_the_indexes_equal(tmp_path, monkeypatch):
+    """Ctrl-C right after the third chunk of cycles reached cycles.rec, before it was counted for
+    the indexes (what made the record 500 rows longer than indexes.json once in CI): the interrupt
+    waits until the chunk is counted too."""
+    real = RecordWriter.extend
+    written = []
+
+    def extend(self, rows):
+        real(self, rows)
+        written.append(rows.size)
+        if len(written) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(RecordWriter, "extend", extend)
+    with pytest.raises(Interrupted) as info:
+        stream_reference(tmp_path, RunConfig(duration=10.0).validate())
+    indexes = json.loads((tmp_path / "indexes.json").read_text())
+    assert load_cycles(tmp_path / "cycles.rec").size == info.value.cycles == indexes["cycles"] == sum(written)

@@ -12,8 +12,11 @@ controller and the plant.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
+import signal
+import threading
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -107,14 +110,29 @@ def stream_reference(out: Path, cfg: RunConfig, progress: Callable[[int], None] 
     acc = IndexAccumulator(cfg.contour)
     try:
         for chunk in iter_reference(cfg, progress, progress_every):
-            writer.extend(chunk)
-            acc.add(chunk)
+            with _ctrl_c_deferred():  # the record and the indexes hold the same cycles
+                writer.extend(chunk)
+                acc.add(chunk)
     except KeyboardInterrupt:
         writer.close()
         indexes = _write_indexes(out, acc.result(cfg.to_dict()))
         raise Interrupted(acc.cycles, indexes) from None
     writer.close()
     return _write_indexes(out, acc.result(cfg.to_dict()))
+
+
+@contextlib.contextmanager
+def _ctrl_c_deferred():
+    """SIGINT held back (it comes, as KeyboardInterrupt, right after the block): a Ctrl-C between
+    writing a chunk and counting it made cycles.rec 500 rows longer than indexes.json said."""
+    main = threading.current_thread() is threading.main_thread()
+    if main:
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        if main:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def _write_indexes(out: Path, indexes: dict) -> dict:
