@@ -137,18 +137,13 @@ class CyclicMaster:
         self._sync = profile.sync_message(0)
         self._sync_data = [bytes([cs.sync_counter(k)]) for k in range(cs.SYNC_COUNTER_OVERFLOW)]
         self._n_tpdo = len(profile.tpdo_cob_ids)
-        self._rpdo_msgs: dict[int, can.Message] = {}
+        self._rpdo_frames = cs.CyclicFrames(profile.message)
 
     # -- frames ---------------------------------------------------------------------------------
     def _send_rpdo(self, cx: int, cy: int, controlword: int = cia.CONTROLWORD_ENABLE_OPERATION) -> None:
-        send, msgs = self.bus.send, self._rpdo_msgs
+        send, frame = self.bus.send, self._rpdo_frames
         for cob_id, data in self.profile.encode_rpdo(controlword, cx, cy):
-            msg = msgs.get(cob_id)
-            if msg is None:  # built once per COB-ID, then only its data changes
-                msg = msgs[cob_id] = self.profile.message(cob_id, data)
-            else:
-                msg.data = data
-            send(msg)
+            send(frame(cob_id, data))
 
     def _send_sync(self, k: int) -> int:
         """SYNC of cycle k, with its counter; returns the CLOCK_MONOTONIC time it went out [ns]."""

@@ -113,7 +113,7 @@ class Plant:
             self.nodes = [DriveNode(n, (a,), (axes[a],)) for a, n in enumerate(self.profile.node_ids)]
         self.by_id = {n.node_id: n for n in self.nodes}
         self._tpdo_node = {cia.tpdo1_id(n.node_id): n for n in self.nodes}
-        self._tpdo_msgs: dict[int, can.Message] = {}
+        self._tpdo_frames = cs.CyclicFrames(self._message)
         self.axis_node = {}  # gantry axis -> (node, local axis)
         for node in self.nodes:
             for local, axis in enumerate(node.axes):
@@ -175,24 +175,21 @@ class Plant:
 
     # -- set-up --------------------------------------------------------------------------------
     def open_scratch(self) -> None:
-        """The FMU and the latched state only (warm_up's plant)."""
-        self.fmu_path = resolve_fmu(self.cfg)
-        self._fmu = GantryFMU(self.fmu_path, parameters=self.cfg.plant_parameter_values())
+        """The FMU and the state latched from it: all warm_up's scratch plant opens, and where open starts."""
+        if self._fmu is None:
+            self.fmu_path = resolve_fmu(self.cfg)
+            self._fmu = GantryFMU(self.fmu_path, parameters=self.cfg.plant_parameter_values())
         self._outputs = self._fmu.read()
         self._latch()
 
     def open(self) -> None:
-        if self._fmu is None:
-            self.fmu_path = resolve_fmu(self.cfg)
-            self._fmu = GantryFMU(self.fmu_path, parameters=self.cfg.plant_parameter_values())
+        self.open_scratch()
         if self._bus is None:
             # No kernel filters: a drive on a real bus sees every frame, and one it does not know
             # is logged, not silently dropped (its own transmissions never come back to it).
             self._bus = open_bus(BusConfig(**self.cfg.bus), node_ids=self.profile.node_ids)
         self._bus, self.bus_faults = wrap(self._bus, self.fault_list, self.cfg.period,
                                           self.cfg.mode == "lockstep", on_event=self._event)
-        self._outputs = self._fmu.read()
-        self._latch()
         if self.telemetry is None:
             helpers_off_loop_cpu(self.cfg, self.cfg.plant_cpu)
             self.telemetry = RoleTelemetry(self.cfg, "plant")
@@ -427,11 +424,9 @@ class Plant:
         fmu = self._fmu
         spec, self._spec = self._spec, None
         if self._stepped_from is not None:  # 1: the interval since the last SYNC
-            if spec is not None and latch_us - spec[0] > self._period_us:  # ticks skipped: step, exactly
-                fmu.do_step((latch_us - spec[0]) * 1e-6)
-                self._outputs = fmu.read()
-                self._fmu_us, spec = latch_us, None
-            elif spec is not None:  # stepped ahead to the grid's time of this SYNC: from there to it
+            if spec is not None and latch_us - spec[0] > self._period_us:
+                spec = None  # ticks were skipped: the FMU steps on to this SYNC exactly, not carried on
+            if spec is not None:  # stepped ahead to the grid's time of this SYNC: from there to it
                 self._outputs = self._extrapolated(spec, latch_us)
             else:
                 fmu.set_inputs(*self._inputs)
@@ -448,15 +443,10 @@ class Plant:
             self.counts["syncs_overtaken"] += 1
             t_sent = None
         else:
-            tpdo_node, msgs, send = self._tpdo_node, self._tpdo_msgs, self._bus.send
+            tpdo_node, frame, send = self._tpdo_node, self._tpdo_frames, self._bus.send
             for cob_id, data in self.profile.encode_tpdo(self._statuswords(), *self._enc, cs.sync_counter(k), latch_us):
                 if tpdo_node[cob_id].nmt_state == cia.OPERATIONAL:
-                    msg = msgs.get(cob_id)
-                    if msg is None or len(msg.data) != len(data):  # one per COB-ID: only its data changes
-                        msg = msgs[cob_id] = self._message(cob_id, data)
-                    else:
-                        msg.data = data
-                    send(msg)
+                    send(frame(cob_id, data))
             t_sent = time.time()
         if spec is not None and latch_us > spec[0]:  # the FMU exactly to this SYNC, the TPDO out
             fmu.do_step((latch_us - spec[0]) * 1e-6)

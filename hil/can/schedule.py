@@ -325,6 +325,23 @@ class FdProfile(_Profile):
         return None, (cw_x, cw_y), (t_x, t_y)
 
 
+class CyclicFrames:
+    """One can.Message per COB-ID, built by `make(cob_id, data)` the first time: on the cyclic
+    path only its data changes (building a Message costs microseconds a cycle)."""
+
+    def __init__(self, make):
+        self._make = make
+        self._msgs: dict[int, can.Message] = {}
+
+    def __call__(self, cob_id: int, data: bytes) -> can.Message:
+        msg = self._msgs.get(cob_id)
+        if msg is None or len(msg.data) != len(data):
+            msg = self._msgs[cob_id] = self._make(cob_id, data)
+        else:
+            msg.data = data
+        return msg
+
+
 def make_profile(name: str, node_ids: Sequence[int] | None = None, stamped: bool = False):
     """Profile by name: ``"classical"`` (default nodes 1, 2) or ``"fd"`` (default node 1)."""
     if name == "classical":
