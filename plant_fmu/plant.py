@@ -52,6 +52,7 @@ from .cia402 import State
 from .drive import CommError, DriveNode
 from .faults import PlantFaults
 from .fmu import GantryFMU
+from .sync_answer import for_plant
 
 log = logging.getLogger("hil.plant")
 
@@ -129,7 +130,7 @@ class Plant:
         self._fmu = fmu
         self.stop_requested = False
         self.counts = {"late_rpdo": 0, "bad_length": 0, "unknown_cob_id": 0, "sdo_aborts": 0, "syncs_ignored": 0,
-                       "syncs_missed": 0, "syncs_overtaken": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
+                       "syncs_missed": 0, "syncs_overtaken": 0, "syncs_answered_in_c": 0, "sync_answer_mismatch": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
                        "sync_timeout": 0}
         self.unknown_ids: set[int] = set()
         self.rows = RecordWriter(Path(cfg.out) / "plant.rec" if cfg.out else None, PLANT_DTYPE)
@@ -172,6 +173,8 @@ class Plant:
         self.telemetry = None
         self.publish = None
         self._late_events = 0
+        self._answer = None  # realtime over hostbus: the SYNC answered in C (sync_answer.py)
+        self._armed_for = None  # (cycle, statuswords) the C answer is armed for
 
     # -- set-up --------------------------------------------------------------------------------
     def open_scratch(self) -> None:
@@ -190,6 +193,8 @@ class Plant:
             self._bus = open_bus(BusConfig(**self.cfg.bus), node_ids=self.profile.node_ids)
         self._bus, self.bus_faults = wrap(self._bus, self.fault_list, self.cfg.period,
                                           self.cfg.mode == "lockstep", on_event=self._event)
+        if not BusConfig(**self.cfg.bus).in_process:
+            self._answer = for_plant(self._bus, self.cfg, self._period_us, MAX_SYNC_GAP_US, self._resolution)
         if self.telemetry is None:
             helpers_off_loop_cpu(self.cfg, self.cfg.plant_cpu)
             self.telemetry = RoleTelemetry(self.cfg, "plant")
@@ -225,8 +230,11 @@ class Plant:
             # while a drive watches the master's heartbeat, or its RPDO deadline or SYNC timeout
             # runs, wake at least once a period: a loss is seen within its time plus one period
             idle = min(IDLE_S, period) if self._consumer_seen or self._watch else IDLE_S
+            answered = None
             if backlog:
                 msg = backlog.popleft()
+            elif self._answer is not None and self._grid_s is not None:
+                msg, answered = self._wait_answered(idle)
             elif anticipate and self._grid_s is not None:
                 # Realtime: sleep on a timer until just before the next SYNC is due on the grid,
                 # then poll for it. Not on the socket: a frame that comes meanwhile (the RPDO) waits
@@ -245,14 +253,17 @@ class Plant:
                 msg = recv_spin(bus, idle, spin)
                 # poll for the next frame of the cycle once the cycle is running; sleep otherwise
                 spin = self.spin_s if msg is not None and msg.arbitration_id in self._cyclic_ids else 0.0
-            if msg is not None:
+            if isinstance(msg, can.Message):
                 if anticipate and msg.arbitration_id == cia.SYNC:
+                    while (queued := bus.recv(0.0)) is not None:
+                        backlog.append((queued.arbitration_id, queued.data, queued.timestamp))
+                msg = (msg.arbitration_id, msg.data, msg.timestamp)
+            if msg is not None:
+                if anticipate and msg[0] == cia.SYNC:
                     # a plant behind the grid answers only the newest SYNC: the master has given
                     # up on the older ones (held), and answering them would keep it behind
-                    while (queued := bus.recv(0.0)) is not None:
-                        backlog.append(queued)
-                    self._overtaken = any(m.arbitration_id == cia.SYNC for m in backlog)
-                self.on_frame(msg.arbitration_id, msg.data, msg.timestamp)
+                    self._overtaken = any(m[0] == cia.SYNC for m in backlog)
+                self.on_frame(*msg, answered=answered)
             elif self._watch and self._realtime:  # nothing came: the deadlines run on
                 self.check_timers(int(time.time() * 1e6))
             now = time.monotonic()
@@ -265,13 +276,15 @@ class Plant:
             if self.exit_on_stop and self.was_operational and all(n.nmt_state == cia.STOPPED for n in self.nodes):
                 break
 
-    def on_frame(self, cob_id: int, data, timestamp: float) -> None:
+    def on_frame(self, cob_id: int, data, timestamp: float, answered=None) -> None:
+        """A frame received at `timestamp`; `answered`: a SYNC's TPDOs already sent by the C
+        answer (SyncAnswer.answer())."""
         if self._watch and self._realtime:
             # the time the frame came, before what it brings: a SYNC later than its timeout is
             # one lost, even when the loop reads it at once
             self.check_timers(int(timestamp * 1e6))
         if cob_id == cia.SYNC:
-            self.on_sync(timestamp, data[0] if len(data) == 1 else None)
+            self.on_sync(timestamp, data[0] if len(data) == 1 else None, answered)
         elif cob_id in self.rpdo_ids:
             self.on_rpdo(cob_id, data, timestamp)
         elif cob_id in self.sdo_rx:
@@ -363,15 +376,17 @@ class Plant:
         if self._enabled:
             self._note_enabled()
 
-    def on_sync(self, timestamp: float, counter: int | None = None) -> None:
+    def on_sync(self, timestamp: float, counter: int | None = None, answered=None) -> None:
         """SYNC k: integrate the interval that just ended with the torque in force, latch the
         position at this SYNC and send it, then apply the torque received since the last SYNC.
 
         The SYNC's time on the drive's clock, in whole µs (0x1013's unit), is the latch time:
         lockstep takes k Ts (virtual time), realtime the SYNC's receive timestamp (kernel
         SO_TIMESTAMPNS on socketcan and hostbus). The FMU integrates exactly to it, so the
-        position sent is the position at the time the TPDO says."""
-        t_read = time.time()
+        position sent is the position at the time the TPDO says. `answered`: the TPDOs went out
+        from the C answer (latch µs, enc_x, enc_y, read time, sent time), which latched as this
+        does; counted in `sync_answer_mismatch` where it did not."""
+        t_read = time.time() if answered is None else answered[3]
         overtaken, self._overtaken = self._overtaken, False
         live = [n for n in self.nodes if n.nmt_state == cia.OPERATIONAL]
         if not live:
@@ -442,6 +457,12 @@ class Plant:
         if overtaken:  # no TPDO: a newer SYNC is queued (realtime, a plant behind the grid)
             self.counts["syncs_overtaken"] += 1
             t_sent = None
+        elif answered is not None:
+            self.counts["syncs_answered_in_c"] += 1
+            t_sent = answered[4]
+            if answered[:3] != (latch_us, *self._enc):
+                self.counts["sync_answer_mismatch"] += 1
+                log.error("plant: cycle %d: the C answer latched %s, the plant %s", k, answered[:3], (latch_us, *self._enc))
         else:
             tpdo_node, frame, send = self._tpdo_node, self._tpdo_frames, self._bus.send
             for cob_id, data in self.profile.encode_tpdo(self._statuswords(), *self._enc, cs.sync_counter(k), latch_us):
@@ -490,6 +511,49 @@ class Plant:
             self.publish(row)
         self.k = k + 1
 
+    def _wait_answered(self, idle: float) -> tuple:
+        """Realtime over hostbus: wait for the next frame in C, which answers the SYNC when it
+        comes if it may (sync_answer.py): (cob_id, data, receive time) or None, and the answer.
+        What was queued behind a SYNC goes to the backlog, as in the Python path."""
+        answer = self._answer
+        self._arm_answer()
+        now = time.time()
+        due = self._grid_s + self.k * self.cfg.period
+        frames = answer.wait(due - SYNC_LEAD_S, due + SYNC_LATE_S, now + idle)
+        if not frames:
+            return None, None
+        if frames[0][0] == cia.SYNC:
+            self._armed_for = self._armed_for and (None, self._armed_for[1])  # C disarms at every SYNC
+            self._backlog.extend(frames[1:])
+            while answer.more and (queued := self._bus.recv(0.0)) is not None:
+                self._backlog.append((queued.arbitration_id, queued.data, queued.timestamp))
+        return frames[0], answer.answer() if answer.answered else None
+
+    def _arm_answer(self) -> None:
+        """Arm the C answer for SYNC self.k where the plant has stepped ahead to it and every
+        drive is operational, with its TPDOs as on_sync would encode them now: in full once a
+        cycle, then again only where a frame changed a statusword."""
+        answer, spec = self._answer, self._spec
+        if spec is None or self._stepped_from is None or any(n.nmt_state != cia.OPERATIONAL for n in self.nodes):
+            answer.disarm()
+            self._armed_for = None
+            return
+        words = self._statuswords()
+        k = self.k
+        if self._armed_for == (k, words):
+            return
+        if self._armed_for is None or self._armed_for[1] != words:
+            answer.set_frames(self.profile, self.profile.encode_tpdo(words, 0, 0))
+        if self._armed_for is None or self._armed_for[0] != k:
+            answer.set_peers()
+            counted = self.nodes[0].values.get((cia.SYNC_COUNTER_OVERFLOW_VALUE, 0), 0) > 1
+            check = None
+            if self._watch:
+                check = min((t for t in (n.next_check_us() for n in self.nodes) if t is not None), default=None)
+            echo = cs.sync_counter(k)
+            answer.arm(echo if counted else -1, echo, self._t0_us, self._latch_us, spec, check)
+        self._armed_for = (k, words)
+
     # -- stepping ahead (realtime) ----------------------------------------------------------------
     def _step_ahead(self, k_next: int) -> None:
         """Step the FMU, with the inputs just applied, to the grid's time of SYNC k_next, the
@@ -497,7 +561,7 @@ class Plant:
         TPDO. Skipped when that time has passed (the plant is behind: the work would only be
         added to its cycle), or is off by more than two periods (a step of the wall clock)."""
         due_s = self._grid_s + k_next * self.cfg.period
-        if time.time() >= due_s:  # behind: the SYNC may be waiting already; no time to gain
+        if self._answer is None and time.time() >= due_s:  # behind: the SYNC may be waiting already
             return
         due_us = int(round(due_s * 1e6)) - self._t0_us
         h_us = due_us - self._fmu_us

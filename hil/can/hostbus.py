@@ -238,6 +238,7 @@ class HostBus(BusABC):
         self.malformed = 0
         self._filters_c: Optional[tuple] = None
         self._peers: tuple = ()  # ((file name, connected socket), ...)
+        self._peer_fds: tuple = (None, ())  # (_peers, their ((file name, fd), ...))
         self._refused: set[str] = set()
         self._scanned_mtime = -1
         self._racy = True
@@ -392,13 +393,29 @@ class HostBus(BusABC):
         for name, sock in self._current_peers():
             try:
                 sock.send(frame)
-            except BlockingIOError:
-                self.dropped[name] += 1
             except OSError as exc:
-                if exc.errno in PEER_GONE:
-                    self._drop(name)
-                    continue
-                raise BusError(f"{self.channel_info}: cannot send to {name}: {exc.strerror}") from None
+                self.send_failed(name, exc.errno)
+
+    def peer_sockets(self) -> tuple:
+        """((file name, file descriptor), ...): the sockets a send goes to now, one per other
+        member of the channel, for a sender outside Python (plant_fmu.sync_answer), which reports
+        each failed datagram to `send_failed`."""
+        if self._closed:
+            raise BusError(f"{self.channel_info}: send on a bus that was shut down")
+        peers = self._current_peers()
+        if peers is not self._peer_fds[0]:  # the same tuple while the membership is unchanged
+            self._peer_fds = peers, tuple((name, sock.fileno()) for name, sock in peers)
+        return self._peer_fds[1]
+
+    def send_failed(self, name: str, err: int) -> None:
+        """A datagram to peer `name` failed with errno `err`: a full queue loses the frame
+        (counted in `dropped`), a peer gone is forgotten, anything else is a BusError."""
+        if err in (errno.EAGAIN, errno.EWOULDBLOCK):
+            self.dropped[name] += 1
+        elif err in PEER_GONE:
+            self._drop(name)
+        else:
+            raise BusError(f"{self.channel_info}: cannot send to {name}: {os.strerror(err)}")
 
     def _read(self) -> Optional[Message]:
         """The first queued frame that passes the filters (others are discarded), or None when the

@@ -187,6 +187,17 @@ def pdo_struct(entries: Sequence[int], fd: bool) -> struct.Struct:
     return struct.Struct(fmt + "x" * (padded - size))
 
 
+def _field_offsets(entries: Sequence[int]) -> dict[tuple[int, int], int]:
+    """{(object index, local axis): byte offset} of a mapping's entries in its frame's data."""
+    out, offset = {}, 0
+    for e in entries:
+        index, bits = e >> 16, e & 0xFF
+        axis = 1 if index >= cia.CONTROLWORD + cia.AXIS_OFFSET else 0
+        out[(index - cia.AXIS_OFFSET * axis, axis)] = offset
+        offset += bits // 8
+    return out
+
+
 class Tpdo(NamedTuple):
     """A decoded TPDO. `axis` is the axis of a one-axis node, None for a node of both axes, whose
     statusword and position are then (x, y) pairs. `counter` and `stamp_us` are None when the
@@ -268,6 +279,16 @@ class ClassicalProfile(_Profile):
         extra = (counter,) if self.stamped else ()
         return [(tx, _pack(st, tx, sw_x, position_x, *extra)), (ty, _pack(st, ty, sw_y, position_y, *extra))]
 
+    def tpdo_fields(self) -> dict[int, tuple]:
+        """{TPDO COB-ID: (offset of x's position actual, of y's, of the 0x1013 stamp, of the
+        SYNC counter echo)} in the frame's data, None where the frame has none (plant_fmu.sync_answer
+        fills them in C)."""
+        at = _field_offsets(self.tpdo_entries)
+        pos = at[(cia.POSITION_ACTUAL_VALUE, 0)]
+        more = at.get((cia.HIGH_RESOLUTION_TIME_STAMP, 0)), at.get((cia.SYNC_COUNTER_ECHO, 0))
+        tx, ty = self.tpdo_cob_ids
+        return {tx: (pos, None, *more), ty: (None, pos, *more)}
+
     def decode_rpdo(self, cob_id: int, data) -> tuple[int, int, int]:
         """``(axis, controlword, target_torque)`` of one node's RPDO1."""
         axis = self._rpdo_axis.get(cob_id)
@@ -317,6 +338,11 @@ class FdProfile(_Profile):
         cob = self.tpdo_cob_ids[0]
         extra = (stamp_us & 0xFFFFFFFF, counter) if self.stamped else ()
         return [(cob, _pack(self.tpdo_struct, cob, sw_x, position_x, sw_y, position_y, *extra))]
+
+    def tpdo_fields(self) -> dict[int, tuple]:
+        at = _field_offsets(self.tpdo_entries)
+        return {self.tpdo_cob_ids[0]: (at[(cia.POSITION_ACTUAL_VALUE, 0)], at[(cia.POSITION_ACTUAL_VALUE, 1)],
+                                       at.get((cia.HIGH_RESOLUTION_TIME_STAMP, 0)), at.get((cia.SYNC_COUNTER_ECHO, 0)))}
 
     def decode_rpdo(self, cob_id: int, data):
         if cob_id != self.rpdo_cob_ids[0]:

@@ -1,0 +1,249 @@
+/* The plant's answer to a SYNC, in C: wait for the SYNC on a hostbus socket, latch the position
+ * at its receive time and send the TPDOs, before any Python runs (plant_fmu/sync_answer.py).
+ *
+ * Python arms one answer at a time: the TPDO frames with the statuswords filled in, where the
+ * position, the time stamp and the SYNC counter echo go, and the FMU's outputs at
+ * the grid's time of the coming SYNC (the plant stepped ahead to it). sa_wait() sleeps until
+ * wake_at, polls until poll_until, then blocks until block_until, and returns the first frame to
+ * come. A SYNC it answers at once: position carried on from the grid's time to the SYNC's receive
+ * time exactly as Plant._extrapolated does it (same operations in the same order, IEEE double,
+ * no contraction into FMAs), counts rounded as gantry_model.c rounds them. Everything else
+ * (RPDOs, NMT, SDO, a SYNC it may not answer) goes back to Python, which handles it as before.
+ *
+ * Frames are hostbus's wire layout, a Linux struct canfd_frame cut after its data
+ * (hil/can/hostbus.py); receive time stamps are SO_TIMESTAMPNS (CLOCK_REALTIME).
+ */
+#define _GNU_SOURCE
+#include <errno.h>
+#include <math.h>
+#include <poll.h>
+#include <stdint.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <time.h>
+
+#define SA_MAX_TX 16
+#define SA_MAX_TPDO 4
+#define SA_MAX_RX 64
+#define SA_HEADER 8
+#define SA_MTU 72
+#define CAN_EFF_FLAG 0x80000000u
+#define CAN_RTR_FLAG 0x40000000u
+#define CAN_ERR_FLAG 0x20000000u
+#define CANFD_FDF 0x04
+#define SYNC_ID 0x080u
+
+/* sa_state.at[]: the armed answer's integers */
+enum {
+    AT_EXPECT_COUNTER,  /* the SYNC counter it answers; -1: none checked */
+    AT_T0_US,           /* the drive clock's µs at the first SYNC */
+    AT_LAST_LATCH_US,   /* the last SYNC's latch time on that clock */
+    AT_DUE_US,          /* the grid's time of the coming SYNC, where the FMU is */
+    AT_H_US,            /* the FMU's step ahead to due_us */
+    AT_CHECK_AT_US,     /* a drive monitor may run out after this: Python answers */
+    AT_ENC_X, AT_ENC_Y, /* the FMU's own counts at due_us */
+    AT_ECHO,            /* the SYNC counter echo 0x2100 in the TPDO */
+    AT_N
+};
+
+typedef struct {
+    uint32_t can_id;
+    uint8_t len;
+    uint8_t flags;
+    uint8_t res[2];
+    uint8_t data[64];
+} sa_frame;
+
+typedef struct {
+    /* the bus */
+    int32_t rx_fd;
+    int32_t fd_ok;               /* a classical bus ignores FD frames, as hostbus does */
+    int32_t n_tx;
+    int32_t tx_fd[SA_MAX_TX];
+    /* the wait [CLOCK_REALTIME s] */
+    double wake_at, poll_until, block_until;
+    /* the bus's and the drives' constants */
+    int64_t period_us, max_gap_us;
+    double resolution;           /* m per count */
+    /* the armed answer: set armed = 1 */
+    int32_t armed;
+    int64_t at[AT_N];            /* see the AT_* indexes */
+    double spec[6];              /* the FMU's x, y, vx, vy at due_us, and vx, vy h_us before it */
+    int32_t n_tpdo;
+    int32_t tpdo_size[SA_MAX_TPDO];       /* wire bytes of each TPDO */
+    int32_t pos_off[SA_MAX_TPDO][2];      /* data offset of x's, y's position (I32), -1: none */
+    int32_t stamp_off[SA_MAX_TPDO];       /* of 0x1013 (U32 µs), -1: none */
+    int32_t echo_off[SA_MAX_TPDO];        /* of 0x2100 (U8), -1: none */
+    sa_frame tpdo[SA_MAX_TPDO];
+    /* what came */
+    int32_t n_rx;
+    int32_t more;                /* frames still queued after SA_MAX_RX */
+    int32_t malformed;           /* datagrams that were not a frame (skipped), running count */
+    sa_frame rx[SA_MAX_RX];
+    double rx_ts[SA_MAX_RX];
+    double t_read;               /* when the first of them was read */
+    /* the answer, if answered */
+    int32_t answered;
+    int64_t latch_us;
+    int32_t enc_x, enc_y;
+    double t_sent;
+    int32_t tx_errno[SA_MAX_TX]; /* 0, EAGAIN (that peer's queue was full) or why the send failed */
+} sa_state;
+
+static double now_s(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_REALTIME, &ts);
+    return (double)ts.tv_sec + (double)ts.tv_nsec * 1e-9;
+}
+
+/* One datagram into s->rx[i]: 1 a frame, 0 nothing queued, -errno on failure. */
+static int read_one(sa_state *s, int i)
+{
+    for (;;) {
+        char control[CMSG_SPACE(sizeof(struct timespec))];
+        struct iovec iov = {.iov_base = &s->rx[i], .iov_len = SA_MTU};
+        struct msghdr mh = {.msg_iov = &iov, .msg_iovlen = 1, .msg_control = control,
+                            .msg_controllen = sizeof control};
+        ssize_t n = recvmsg(s->rx_fd, &mh, MSG_DONTWAIT);
+        if (n < 0)
+            return (errno == EAGAIN || errno == EWOULDBLOCK) ? 0 : -errno;
+        sa_frame *f = &s->rx[i];
+        int remote = (f->can_id & CAN_RTR_FLAG) != 0;
+        int fd = (f->flags & CANFD_FDF) != 0;
+        if (n < SA_HEADER || (mh.msg_flags & MSG_TRUNC) || n != SA_HEADER + (remote ? 0 : f->len)
+            || f->len > (fd ? 64 : 8)) {
+            s->malformed++;
+            continue;
+        }
+        if (fd && !s->fd_ok)
+            continue;
+        double stamp = -1.0;
+        for (struct cmsghdr *c = CMSG_FIRSTHDR(&mh); c; c = CMSG_NXTHDR(&mh, c)) {
+            if (c->cmsg_level == SOL_SOCKET && c->cmsg_type == SCM_TIMESTAMPNS) {
+                struct timespec ts;
+                memcpy(&ts, CMSG_DATA(c), sizeof ts);
+                stamp = (double)ts.tv_sec + (double)ts.tv_nsec * 1e-9;
+            }
+        }
+        s->rx_ts[i] = stamp >= 0 ? stamp : now_s();
+        return 1;
+    }
+}
+
+static int is_sync(const sa_frame *f)
+{
+    return (f->can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG)) == 0 && f->can_id == SYNC_ID;
+}
+
+static void put_le32(uint8_t *p, uint32_t v)
+{
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+    p[2] = (uint8_t)(v >> 16);
+    p[3] = (uint8_t)(v >> 24);
+}
+
+/* The armed answer to the SYNC in rx[0], if it may be given here: 1 sent, 0 left to Python. */
+static int answer(sa_state *s)
+{
+    const sa_frame *f = &s->rx[0];
+    double ts = s->rx_ts[0];
+    if (s->at[AT_EXPECT_COUNTER] >= 0 && (f->len != 1 || f->data[0] != (uint8_t)s->at[AT_EXPECT_COUNTER]))
+        return 0;
+    if ((int64_t)(ts * 1e6) > s->at[AT_CHECK_AT_US])  /* the drive's monitors are Python's */
+        return 0;
+    int64_t latch_us = (int64_t)nearbyint(ts * 1e6) - s->at[AT_T0_US];  /* Python's round(): half to even */
+    int64_t gap = latch_us - s->at[AT_LAST_LATCH_US];
+    if (gap <= 0 || gap >= s->max_gap_us || latch_us - s->at[AT_DUE_US] > s->period_us)
+        return 0;
+    int32_t enc_x = (int32_t)s->at[AT_ENC_X], enc_y = (int32_t)s->at[AT_ENC_Y];
+    double e = (double)(latch_us - s->at[AT_DUE_US]) * 1e-6;
+    if (e != 0) {  /* Plant._extrapolated */
+        double h = (double)s->at[AT_H_US] * 1e-6;
+        double ax = (s->spec[2] - s->spec[4]) / h, ay = (s->spec[3] - s->spec[5]) / h;
+        double x = s->spec[0] + (s->spec[2] + 0.5 * ax * e) * e;
+        double y = s->spec[1] + (s->spec[3] + 0.5 * ay * e) * e;
+        enc_x = (int32_t)floor(x / s->resolution + 0.5);
+        enc_y = (int32_t)floor(y / s->resolution + 0.5);
+    }
+    for (int i = 0; i < s->n_tpdo; i++) {
+        uint8_t *d = s->tpdo[i].data;
+        if (s->pos_off[i][0] >= 0)
+            put_le32(d + s->pos_off[i][0], (uint32_t)enc_x);
+        if (s->pos_off[i][1] >= 0)
+            put_le32(d + s->pos_off[i][1], (uint32_t)enc_y);
+        if (s->stamp_off[i] >= 0)
+            put_le32(d + s->stamp_off[i], (uint32_t)latch_us);
+        if (s->echo_off[i] >= 0)
+            d[s->echo_off[i]] = (uint8_t)s->at[AT_ECHO];
+        for (int p = 0; p < s->n_tx; p++) {
+            if (send(s->tx_fd[p], &s->tpdo[i], (size_t)s->tpdo_size[i], MSG_DONTWAIT) < 0 && !s->tx_errno[p])
+                s->tx_errno[p] = errno;
+        }
+    }
+    s->t_sent = now_s();
+    s->latch_us = latch_us;
+    s->enc_x = enc_x;
+    s->enc_y = enc_y;
+    return 1;
+}
+
+/* Block until a datagram is queued on fd or `left` seconds have passed: 0, or -errno (EINTR: a
+ * signal, Ctrl-C, goes back to Python, which handles it). */
+static int block(int fd, double left)
+{
+    struct timespec ts = {.tv_sec = (time_t)left, .tv_nsec = (long)((left - (double)(time_t)left) * 1e9)};
+    struct pollfd p = {.fd = fd, .events = POLLIN};
+    return ppoll(&p, 1, &ts, NULL) < 0 ? -errno : 0;
+}
+
+/* Frames that came, in s->rx[0 .. n_rx-1]: 0 none by block_until, -errno on failure. A SYNC
+ * comes with what was queued behind it; it is answered (s->answered) only when nothing newer
+ * than it is among them. */
+int sa_wait(sa_state *s)
+{
+    s->n_rx = s->more = s->answered = 0;
+    memset(s->tx_errno, 0, sizeof s->tx_errno);
+    for (;;) {
+        int got = read_one(s, 0);
+        if (got < 0)
+            return got;
+        if (got)
+            break;
+        double now = now_s();
+        if (now >= s->wake_at && now < s->poll_until)
+            continue;
+        double until = now < s->wake_at ? s->wake_at : s->block_until;
+        if (now >= until)
+            return 0;
+        int rc = block(s->rx_fd, until - now);
+        if (rc)
+            return rc;
+    }
+    s->t_read = now_s();
+    s->n_rx = 1;
+    if (!is_sync(&s->rx[0]))
+        return 1;
+    int newer = 0;
+    while (s->n_rx < SA_MAX_RX) {
+        int got = read_one(s, s->n_rx);
+        if (got < 0)
+            return got;
+        if (!got)
+            break;
+        newer |= is_sync(&s->rx[s->n_rx]);
+        s->n_rx++;
+    }
+    if (s->n_rx == SA_MAX_RX)
+        s->more = 1;
+    if (s->armed && !newer && !s->more)
+        s->answered = answer(s);
+    s->armed = 0;
+    return s->n_rx;
+}
+
+int sa_size(void)
+{
+    return (int)sizeof(sa_state);
+}

@@ -1,0 +1,166 @@
+"""The plant's SYNC answer in C (plant_fmu/sync_answer.py, src/sync_answer.c): realtime over
+hostbus, the TPDOs go out microseconds after the SYNC, with the position the plant latches."""
+import threading
+import time
+import types
+import uuid
+
+import can
+import numpy as np
+
+from hil.can import cia
+from hil.can import schedule as cs
+from hil.can.bus import open_bus
+from hil.config import BusConfig, RunConfig
+from plant_fmu.cia402 import MODE_CST, State
+from plant_fmu.plant import Plant
+from plant_fmu.sync_answer import SyncAnswer
+
+RESOLUTION = 1e-7  # m per count
+# the longest the C answer carries a position on: a period on a run; 1 s here, so that a test
+# process preempted between arming and its SYNC does not make a case the Python path's
+CARRY_US = 1_000_000
+
+
+def _peer_pair():
+    channel = f"answer-{uuid.uuid4().hex[:8]}"
+    cfg = BusConfig(interface="hostbus", channel=channel, fd=True)
+    return open_bus(cfg), open_bus(cfg)
+
+
+def test_the_c_answer_carries_the_position_on_exactly_as_the_plant_does():
+    """1000 random states stepped ahead to a grid time, SYNCs received 0-60 µs after it: the
+    counts and latch time the C answer sends are those Plant._extrapolated gives at the SYNC's
+    receive time, to the bit (no fused multiply-add, the same rounding), and the TPDO carries
+    them with the statuswords and the SYNC counter echo as the profile encodes them."""
+    plant_bus, master = _peer_pair()
+    profile = cs.make_profile("fd", None, stamped=True)
+    fake = types.SimpleNamespace(_resolution=RESOLUTION)
+    rng = np.random.default_rng(7)
+    try:
+        answer = SyncAnswer(plant_bus, period_us=CARRY_US, max_gap_us=10 * CARRY_US, resolution=RESOLUTION)
+        t0_us = int(round(time.time() * 1e6))
+        answer.set_frames(profile, profile.encode_tpdo((0x1237, 0x0637), 0, 0))
+        answer.set_peers()
+        got = []
+        for i in range(1000):
+            x, y = rng.uniform(-0.2, 0.2, 2)
+            vx, vy, vx0, vy0 = rng.uniform(-1.0, 1.0, 4)
+            h_us = int(rng.integers(150, 400))
+            due_us = int(round(time.time() * 1e6)) - t0_us - int(rng.integers(0, 60))
+            out = (int(np.floor(x / RESOLUTION + 0.5)), int(np.floor(y / RESOLUTION + 0.5)), x, y, vx, vy, 0.0, 0.0)
+            spec = (due_us, out, (0, 0, 0.0, 0.0, vx0, vy0, 0.0, 0.0), h_us)
+            echo = cs.sync_counter(i)
+            answer.arm(echo, echo, t0_us, due_us - 200, spec, None)
+            master.send(can.Message(arbitration_id=cia.SYNC, data=[echo], is_extended_id=False))
+            frames = answer.wait(0.0, time.time() + 0.01, time.time() + 0.5)
+            assert frames and frames[0][0] == cia.SYNC and answer.answered, f"SYNC {i} not answered"
+            latch_us, enc_x, enc_y, _, _ = answer.answer()
+            assert latch_us == int(round(frames[0][2] * 1e6)) - t0_us
+            want = Plant._extrapolated(fake, spec, latch_us)
+            assert (enc_x, enc_y) == want[:2], f"case {i}: C {enc_x, enc_y}, Python {want[:2]}"
+            tpdo = master.recv(0.5)
+            got.append((profile.decode_tpdo(tpdo.arbitration_id, tpdo.data), enc_x, enc_y, latch_us, echo))
+    finally:
+        plant_bus.shutdown()
+        master.shutdown()
+    for t, enc_x, enc_y, latch_us, echo in got:
+        assert t.statusword == (0x1237, 0x0637) and t.position == (enc_x, enc_y)
+        assert t.stamp_us == latch_us and t.counter == echo
+    assert len({g[1] for g in got}) > 900  # the cases differ
+
+
+def test_a_sync_it_may_not_answer_goes_to_python_unanswered():
+    """Not armed, the wrong counter, a SYNC later than a period after its grid time (ticks were
+    skipped; 2 s after with a "period" of 1 s here), a newer SYNC queued behind it: no TPDO from C, the SYNC goes back to the plant."""
+    plant_bus, master = _peer_pair()
+    profile = cs.make_profile("fd", None, stamped=True)
+    out = (0, 0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    try:
+        answer = SyncAnswer(plant_bus, period_us=CARRY_US, max_gap_us=10 * CARRY_US, resolution=RESOLUTION)
+        answer.set_frames(profile, profile.encode_tpdo((0x1237, 0x1237), 0, 0))
+        answer.set_peers()
+        t0_us = int(round(time.time() * 1e6))
+
+        def case(arm, counters):
+            now_us = int(round(time.time() * 1e6)) - t0_us
+            if arm is not None:
+                due_us = now_us - arm["early_us"]
+                answer.arm(arm["expect"], 1, t0_us, due_us - 200, (due_us, out, out, 200), None)
+            for c in counters:
+                master.send(can.Message(arbitration_id=cia.SYNC, data=[c], is_extended_id=False))
+            time.sleep(0.002)
+            frames = answer.wait(0.0, time.time() + 0.01, time.time() + 0.5)
+            return [f[1][0] for f in frames], answer.answered, master.recv(0.01)
+
+        assert case(None, [1]) == ([1], False, None)                                # not armed
+        assert case(dict(expect=1, early_us=0), [2]) == ([2], False, None)           # another counter
+        assert case(dict(expect=1, early_us=2 * CARRY_US), [1]) == ([1], False, None)  # 2 s after its grid time
+        assert case(dict(expect=1, early_us=0), [1, 2]) == ([1, 2], False, None)     # a newer one queued
+        frames, answered, tpdo = case(dict(expect=1, early_us=0), [1])              # and one it answers
+        assert frames == [1] and answered and tpdo is not None and tpdo.arbitration_id == 0x181
+    finally:
+        plant_bus.shutdown()
+        master.shutdown()
+
+
+def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_path):
+    """A realtime plant serving a master over hostbus (two threads; 1 ms period, so that the
+    test's own loop keeps it): 600 SYNCs on a grid, each 0-150 µs late as the test's sleeps make
+    it, an RPDO of full torque between them. The plant answers them in C, with no mismatch to
+    what its Python path latches, and each TPDO carries the position and time stamp the plant
+    recorded for that SYNC (to one count: the record is the FMU stepped exactly to the SYNC,
+    the TPDO the position carried on to it). Timing tolerance: at least half the SYNCs answered
+    in C (a SYNC read more than a period after its grid time goes to Python); without the C
+    answer none are, without the carrying-on the counts are tens off at 0.1 m/s."""
+    period = 1e-3
+    channel = f"answer-{uuid.uuid4().hex[:8]}"
+    cfg = RunConfig(profile="fd", mode="realtime", duration=1.0, period=period, out=str(tmp_path), telemetry_hub=None,
+                    bus=BusConfig(interface="hostbus", channel=channel).to_dict()).validate()
+    master = open_bus(BusConfig(**cfg.bus))
+    plant = Plant(cfg, bus=open_bus(BusConfig(**cfg.bus)))
+    n = 600
+    tpdos = []
+    try:
+        plant.open()
+        assert plant._answer is not None
+        node = plant.nodes[0]
+        node.nmt_state = cia.OPERATIONAL
+        node.values[(cia.SYNC_COUNTER_OVERFLOW_VALUE, 0)] = cs.SYNC_COUNTER_OVERFLOW
+        node.stamped = True
+        plant.profile = cs.make_profile("fd", None, stamped=True)
+        for d in node.cia402:
+            d.state, d.mode_of_operation_display = State.OPERATION_ENABLED, MODE_CST
+        thread = threading.Thread(target=plant.serve, kwargs=dict(timeout=30), daemon=True)
+        thread.start()
+        rpdo = plant.profile.message(*plant.profile.encode_rpdo(cia.CONTROLWORD_ENABLE_OPERATION, 1000, -1000)[0])
+        t0 = time.monotonic() + 0.05
+        for k in range(n):
+            while time.monotonic() < t0 + k * period:
+                time.sleep(50e-6)
+            master.send(can.Message(arbitration_id=cia.SYNC, data=[cs.sync_counter(k)], is_extended_id=False))
+            while (msg := master.recv(0.0)) is not None:
+                if msg.arbitration_id == 0x181:
+                    tpdos.append(plant.profile.decode_tpdo(0x181, msg.data))
+            while time.monotonic() < t0 + (k + 0.5) * period:
+                time.sleep(50e-6)
+            master.send(rpdo)
+        time.sleep(0.01)
+        while (msg := master.recv(0.01)) is not None:
+            if msg.arbitration_id == 0x181:
+                tpdos.append(plant.profile.decode_tpdo(0x181, msg.data))
+        plant.stop_requested = True
+        thread.join(5)
+        rows = plant.record()
+    finally:
+        plant.close()
+        master.shutdown()
+    assert plant.counts["sync_answer_mismatch"] == 0
+    assert plant.counts["syncs_answered_in_c"] >= n // 2, plant.counts
+    by_stamp = {int(round(r["t"] * 1e6)): r for r in rows}  # the record's t is the latch time [s]
+    assert len(tpdos) >= n // 2
+    for t in tpdos:
+        row = by_stamp[t.stamp_us]
+        assert t.counter == cs.sync_counter(int(row["k"]))
+        assert abs(t.position[0] - row["enc_x"]) <= 1 and abs(t.position[1] - row["enc_y"]) <= 1
+    assert abs(rows["vx"][-1]) > 0.05  # it moved: carried on 100 µs at that speed is 50 counts
