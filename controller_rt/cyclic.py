@@ -53,10 +53,12 @@ LOCKSTEP_TPDO_WAIT_S = 0.5
 # wall time, not 0.5 s, where the answers come within a few ms
 LOCKSTEP_TPDO_WAIT_MIN_S = 0.1
 LOCKSTEP_WAIT_FACTOR = 20
-# Communication loss is watched from the first fresh TPDO of the run on: before it, the drives'
-# simulator may still be warming up (its first SYNCs took 300 µs and more on a 2-core VM, and it
-# then needed some 40 cycles to catch up with the grid), and a master waits this long for it
-START_TPDO_WAIT_S = 0.1
+# Communication loss is watched once the drives answer in time, `stale_cycles` fresh TPDOs in a
+# row, and at the latest from this long into the run on: before, the drives' simulator may still
+# be warming up (its first SYNCs took 300-600 µs on a 2-core VM, and it then needed up to 1.6 s
+# to work off the backlog), and the master holds for up to this long in a row. The settled
+# indexes start at 0.5 s too (hil.config.SETTLED_FROM_S)
+START_TPDO_WAIT_S = 0.5
 STAMP_WRAP_US = 1 << 32     # 0x1013 is U32 µs: it wraps every 71.6 minutes
 
 
@@ -118,7 +120,8 @@ class CyclicMaster:
         self._stamp_total_us = 0
         self._t_sync_wall = 0.0
         self._stale_run = 0
-        self._fresh_seen = False  # a fresh TPDO has come in this run: communication loss is watched
+        self._fresh_run = 0  # fresh samples in a row
+        self._in_step = False  # the drives have answered in time: communication loss is watched
         self._last_t = 0.0
         self.slow_every = self.slow_us = 0  # a deliberately slow law (timing tests)
         # realtime: the master's heartbeat also goes out from the loop, every `heartbeat_every`
@@ -257,7 +260,9 @@ class CyclicMaster:
         core = self.core
         cmd = core.step(k, sample.enc[0], sample.enc[1], t_ns)
         self._stale_run = 0
-        self._fresh_seen = True
+        self._fresh_run += 1
+        if self._fresh_run >= self.limits.stale_cycles:
+            self._in_step = True
         self.detections.cleared("tpdo_missing")
         self.detections.cleared("tpdo_stale")
         ref = core.ref
@@ -280,17 +285,22 @@ class CyclicMaster:
     def _held(self, k: int) -> None:
         """No fresh TPDO for cycle k: the drives keep the last command. After `stale_cycles` of
         them in a row (25: 5 ms at 0.2 ms, CiA 402's "communication loss" as the master sees it)
-        the master quick-stops every axis and ends the run with outcome `fault`."""
+        the master quick-stops every axis and ends the run with outcome `fault`; in the run's
+        first START_TPDO_WAIT_S, until the drives have answered in time that many cycles in a
+        row, only after that long in a row."""
         self.counts["late_tpdo"] += 1
         self._stale_run += 1
+        self._fresh_run = 0
         self.detections.saw("tpdo_missing", k)
         limit = self.limits.stale_cycles
-        if not self._fresh_seen:
-            limit = max(limit, round(START_TPDO_WAIT_S / self.core.Ts))
+        start = round(START_TPDO_WAIT_S / self.core.Ts)
+        if not self._in_step and k < start:
+            limit = max(limit, start)
         if self._stale_run > limit:
             self.detections.saw("tpdo_lost", k, cycles=self._stale_run)
             self.quick_stop()
-            first = "" if self._fresh_seen else " since the run began"
+            first = "" if self._in_step else " (the drives never answered in time for " \
+                                              f"{self.limits.stale_cycles} cycles in a row)"
             raise CyclicError(k, f"no fresh TPDO for {self._stale_run} cycles in a row{first} (limit "
                                  f"{limit}); quick stop sent to every axis")
         self._send_rpdo(*self._last_cmd)  # the RPDO is cyclic: it goes out, with the last command

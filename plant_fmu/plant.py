@@ -130,7 +130,7 @@ class Plant:
         self._fmu = fmu
         self.stop_requested = False
         self.counts = {"late_rpdo": 0, "bad_length": 0, "unknown_cob_id": 0, "sdo_aborts": 0, "syncs_ignored": 0,
-                       "syncs_missed": 0, "syncs_overtaken": 0, "syncs_answered_in_c": 0, "sync_answer_mismatch": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
+                       "syncs_missed": 0, "syncs_overtaken": 0, "syncs_answered_in_c": 0, "sync_answer_mismatch": 0, "rpdos_held_in_c": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
                        "sync_timeout": 0}
         self.unknown_ids: set[int] = set()
         self.rows = RecordWriter(Path(cfg.out) / "plant.rec" if cfg.out else None, PLANT_DTYPE)
@@ -174,7 +174,8 @@ class Plant:
         self.publish = None
         self._late_events = 0
         self._answer = None  # realtime over hostbus: the SYNC answered in C (sync_answer.py)
-        self._armed_for = None  # (cycle, statuswords) the C answer is armed for
+        self._armed_for = None  # (cycle, statuswords, controlwords) the C answer is armed for
+        self._cw_offsets = (None, {})  # (profile, its RPDOs' controlword offsets)
 
     # -- set-up --------------------------------------------------------------------------------
     def open_scratch(self) -> None:
@@ -230,11 +231,10 @@ class Plant:
             # while a drive watches the master's heartbeat, or its RPDO deadline or SYNC timeout
             # runs, wake at least once a period: a loss is seen within its time plus one period
             idle = min(IDLE_S, period) if self._consumer_seen or self._watch else IDLE_S
-            answered = None
             if backlog:
                 msg = backlog.popleft()
             elif self._answer is not None and self._grid_s is not None:
-                msg, answered = self._wait_answered(idle)
+                msg = self._wait_answered(idle)
             elif anticipate and self._grid_s is not None:
                 # Realtime: sleep on a timer until just before the next SYNC is due on the grid,
                 # then poll for it. Not on the socket: a frame that comes meanwhile (the RPDO) waits
@@ -256,14 +256,14 @@ class Plant:
             if isinstance(msg, can.Message):
                 if anticipate and msg.arbitration_id == cia.SYNC:
                     while (queued := bus.recv(0.0)) is not None:
-                        backlog.append((queued.arbitration_id, queued.data, queued.timestamp))
-                msg = (msg.arbitration_id, msg.data, msg.timestamp)
+                        backlog.append((queued.arbitration_id, queued.data, queued.timestamp, None))
+                msg = (msg.arbitration_id, msg.data, msg.timestamp, None)
             if msg is not None:
                 if anticipate and msg[0] == cia.SYNC:
                     # a plant behind the grid answers only the newest SYNC: the master has given
                     # up on the older ones (held), and answering them would keep it behind
                     self._overtaken = any(m[0] == cia.SYNC for m in backlog)
-                self.on_frame(*msg, answered=answered)
+                self.on_frame(*msg)
             elif self._watch and self._realtime:  # nothing came: the deadlines run on
                 self.check_timers(int(time.time() * 1e6))
             now = time.monotonic()
@@ -511,40 +511,51 @@ class Plant:
             self.publish(row)
         self.k = k + 1
 
-    def _wait_answered(self, idle: float) -> tuple:
-        """Realtime over hostbus: wait for the next frame in C, which answers the SYNC when it
-        comes if it may (sync_answer.py): (cob_id, data, receive time) or None, and the answer.
-        What was queued behind a SYNC goes to the backlog, as in the Python path."""
+    def _wait_answered(self, idle: float) -> tuple | None:
+        """Realtime over hostbus: wait for the next frames in C, which answers the SYNC when it
+        comes if it may (sync_answer.py): the first frame (cob_id, data, receive time, the
+        SYNC's answer or None), or None; the others go to the backlog, as in the Python path."""
         answer = self._answer
         self._arm_answer()
         now = time.time()
         due = self._grid_s + self.k * self.cfg.period
-        frames = answer.wait(due - SYNC_LEAD_S, due + SYNC_LATE_S, now + idle)
+        # a plant that comes late polls on from where it is: blocked, it would pay a wake-up for
+        # the SYNC (35-140 µs here), come later still, and never catch up
+        frames = answer.wait(due - SYNC_LEAD_S, max(due, now) + SYNC_LATE_S, now + idle)
         if not frames:
-            return None, None
-        if frames[0][0] == cia.SYNC:
-            self._armed_for = self._armed_for and (None, self._armed_for[1])  # C disarms at every SYNC
-            self._backlog.extend(frames[1:])
-            while answer.more and (queued := self._bus.recv(0.0)) is not None:
-                self._backlog.append((queued.arbitration_id, queued.data, queued.timestamp))
-        return frames[0], answer.answer() if answer.answered else None
+            return None
+        at = answer.sync_at
+        if at >= 0:
+            self._armed_for = None  # the C answer disarms at every SYNC
+            self.counts["rpdos_held_in_c"] += at
+        reply = answer.answer() if answer.answered else None
+        items = [(c, d, t, reply if i == at else None) for i, (c, d, t) in enumerate(frames)]
+        self._backlog.extend(items[1:])
+        while answer.more and (queued := self._bus.recv(0.0)) is not None:
+            self._backlog.append((queued.arbitration_id, queued.data, queued.timestamp, None))
+        return items[0]
 
     def _arm_answer(self) -> None:
         """Arm the C answer for SYNC self.k where the plant has stepped ahead to it and every
-        drive is operational, with its TPDOs as on_sync would encode them now: in full once a
-        cycle, then again only where a frame changed a statusword."""
+        drive is operational, with its TPDOs as on_sync would encode them now and the RPDOs that
+        may wait for it: in full once a cycle, then again only where a frame changed a
+        statusword or a controlword in force."""
         answer, spec = self._answer, self._spec
         if spec is None or self._stepped_from is None or any(n.nmt_state != cia.OPERATIONAL for n in self.nodes):
             answer.disarm()
             self._armed_for = None
             return
         words = self._statuswords()
+        controlwords = tuple(d.controlword for n in self.nodes for d in n.cia402)
         k = self.k
-        if self._armed_for == (k, words):
+        armed = self._armed_for
+        if armed is not None and armed == (k, words, controlwords):
             return
-        if self._armed_for is None or self._armed_for[1] != words:
+        if armed is None or armed[1] != words:
             answer.set_frames(self.profile, self.profile.encode_tpdo(words, 0, 0))
-        if self._armed_for is None or self._armed_for[0] != k:
+        if armed is None or armed[0] != k or armed[2] != controlwords:
+            answer.set_holds(self._holds(), self.nodes[0].last_sync_us)
+        if armed is None or armed[0] != k:
             answer.set_peers()
             counted = self.nodes[0].values.get((cia.SYNC_COUNTER_OVERFLOW_VALUE, 0), 0) > 1
             check = None
@@ -552,16 +563,36 @@ class Plant:
                 check = min((t for t in (n.next_check_us() for n in self.nodes) if t is not None), default=None)
             echo = cs.sync_counter(k)
             answer.arm(echo if counted else -1, echo, self._t0_us, self._latch_us, spec, check)
-        self._armed_for = (k, words)
+        self._armed_for = (k, words, controlwords)
+
+    def _holds(self) -> list[tuple]:
+        """The RPDOs the C answer may hold back for the SYNC: those of a node whose axes are all
+        in OPERATION ENABLED, while they repeat its controlwords in force (the cyclic case, where
+        cia402 takes no transition)."""
+        out = []
+        profile = self.profile
+        if self._cw_offsets[0] is not profile:
+            self._cw_offsets = (profile, profile.rpdo_controlword_offsets())
+        size = profile.rpdo_struct.size
+        for cob_id, offsets in self._cw_offsets[1].items():
+            node = self.by_id.get(cob_id - cia.RPDO1_BASE)
+            if node is not None and all(d.state is State.OPERATION_ENABLED for d in node.cia402):
+                out.append((cob_id, size, offsets, tuple(d.controlword for d in node.cia402), node.window_us))
+        return out
 
     # -- stepping ahead (realtime) ----------------------------------------------------------------
     def _step_ahead(self, k_next: int) -> None:
         """Step the FMU, with the inputs just applied, to the grid's time of SYNC k_next, the
         earliest it can come: the interval's physics then leaves the path from that SYNC to its
-        TPDO. Skipped when that time has passed (the plant is behind: the work would only be
-        added to its cycle), or is off by more than two periods (a step of the wall clock)."""
+        TPDO. Skipped when the plant is behind (the work would only be added to its cycle): the
+        next SYNC is queued already, or, answering in Python, its time has passed (answering in
+        C, a late SYNC is still answered at once from the step ahead); and when that time is off
+        by more than two periods (a step of the wall clock)."""
         due_s = self._grid_s + k_next * self.cfg.period
-        if self._answer is None and time.time() >= due_s:  # behind: the SYNC may be waiting already
+        if self._answer is None:
+            if time.time() >= due_s:
+                return
+        elif any(m[0] == cia.SYNC for m in self._backlog):
             return
         due_us = int(round(due_s * 1e6)) - self._t0_us
         h_us = due_us - self._fmu_us

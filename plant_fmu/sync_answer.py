@@ -61,8 +61,11 @@ class _State(ctypes.Structure):
                 ("armed", _i32), ("at", _i64 * 9), ("spec", _d * 6),
                 ("n_tpdo", _i32), ("tpdo_size", _i32 * MAX_TPDO), ("pos_off", (_i32 * 2) * MAX_TPDO),
                 ("stamp_off", _i32 * MAX_TPDO), ("echo_off", _i32 * MAX_TPDO), ("tpdo", _Frame * MAX_TPDO),
+                ("n_hold", _i32), ("hold_id", ctypes.c_uint32 * MAX_TPDO), ("hold_len", _i32 * MAX_TPDO),
+                ("hold_cw_off", (_i32 * 2) * MAX_TPDO), ("hold_cw", (_i32 * 2) * MAX_TPDO),
+                ("hold_window_us", _i64 * MAX_TPDO), ("last_sync_us", _i64),
                 ("n_rx", _i32), ("more", _i32), ("malformed", _i32),
-                ("rx", _Frame * MAX_RX), ("rx_ts", _d * MAX_RX), ("t_read", _d),
+                ("rx", _Frame * MAX_RX), ("rx_ts", _d * MAX_RX), ("t_read", _d), ("sync_at", _i32),
                 ("answered", _i32), ("latch_us", _i64), ("enc_x", _i32), ("enc_y", _i32),
                 ("t_sent", _d), ("tx_errno", _i32 * MAX_TX)]
 
@@ -152,6 +155,19 @@ class SyncAnswer:
         s.n_tpdo = len(frames)
         self._frames = frames
 
+    def set_holds(self, holds, last_sync_us: int | None) -> None:
+        """The RPDOs that may wait for the SYNC: `holds` [(cob_id, data bytes, controlword
+        offsets, the controlwords in force, synchronous window µs or 0)]; `last_sync_us` the
+        drives' clock at the last SYNC (None: none yet)."""
+        s = self._s
+        for i, (cob_id, size, offsets, words, window_us) in enumerate(holds):
+            s.hold_id[i], s.hold_len[i], s.hold_window_us[i] = cob_id, size, window_us
+            for a in (0, 1):
+                s.hold_cw_off[i][a] = offsets[a] if a < len(offsets) else -1
+                s.hold_cw[i][a] = words[a] if a < len(words) else 0
+        s.n_hold = len(holds)
+        s.last_sync_us = -1 if last_sync_us is None else last_sync_us
+
     def set_peers(self) -> None:
         """The channel's members now: where the TPDOs go."""
         s = self._s
@@ -176,9 +192,10 @@ class SyncAnswer:
         s.armed = 1
 
     def wait(self, wake_at: float, poll_until: float, block_until: float) -> list[tuple]:
-        """Sleep until `wake_at`, poll until `poll_until`, block until `block_until` (wall-clock
-        s): the frames that came [(cob_id, data, receive time)], [] if none. After a SYNC,
-        `answered` says whether its TPDOs went out (`latch_us`, `enc`, `t_read`, `t_sent`)."""
+        """Block until `wake_at`, poll until `poll_until`, block until `block_until` (wall-clock
+        s): the frames that came [(cob_id, data, receive time)], [] if none; RPDOs held back
+        for the SYNC first. After a SYNC (at `sync_at`), `answered` says whether its TPDOs went
+        out (`answer()`)."""
         s = self._s
         s.wake_at, s.poll_until, s.block_until = wake_at, poll_until, block_until
         n = self._lib.sa_wait(self._ref)
@@ -201,6 +218,11 @@ class SyncAnswer:
             data = b"" if can_id & CAN_RTR_FLAG else ctypes.string_at(ctypes.addressof(f) + 8, f.len)
             out.append((arb, data, s.rx_ts[i]))
         return out
+
+    @property
+    def sync_at(self) -> int:
+        """The index of the SYNC among the frames `wait` returned, -1 if none came."""
+        return self._s.sync_at
 
     @property
     def answered(self) -> bool:

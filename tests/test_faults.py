@@ -175,10 +175,12 @@ def test_a_tpdo_missing_for_n_cycles_stops_the_run_with_a_quick_stop():
     assert first(record)["reaction_latency_s"] == pytest.approx((plant.disabled_at["cycle"] - K0) * 2e-4)
 
 
-def test_communication_loss_is_watched_from_the_first_fresh_tpdo_of_the_run():
-    """Before the first fresh TPDO the master waits START_TPDO_WAIT_S (0.1 s: 500 cycles at 0.2 ms)
-    for a drive simulator that is still warming up; from it on, N + 1 held cycles in a row stop
-    the run. A master that watched from cycle 0 would have stopped at cycle N."""
+def test_communication_loss_is_watched_once_the_drives_answer_in_time():
+    """In the run's first START_TPDO_WAIT_S (0.5 s: 2500 cycles at 0.2 ms) the master holds for a
+    drive simulator that is still warming up, or working off a backlog of SYNCs, until it has
+    answered in time N cycles in a row; from then on, and after that time in any case, N + 1
+    held cycles in a row stop the run. A master that watched from cycle 0, or from the first
+    fresh TPDO, would have stopped at cycle N + 1."""
     sent = []
 
     class Bus:
@@ -188,20 +190,36 @@ def test_communication_loss_is_watched_from_the_first_fresh_tpdo_of_the_run():
     def master():
         return CyclicMaster(Bus(), cs.make_profile("fd", None), ControllerCore("arc", "circle", 2e-4), cycles=None)
 
-    waiting = master()
     start = round(START_TPDO_WAIT_S / 2e-4)
-    assert start == 500 > STALE
+    assert start == 2500 > STALE
+    waiting = master()
     for k in range(start):
         waiting._held(k)  # the RPDO goes out with the last command each time
-    with pytest.raises(CyclicError, match=f"no fresh TPDO for {start + 1} cycles in a row since the run began"):
+    with pytest.raises(CyclicError, match=f"no fresh TPDO for {start + 1} cycles in a row \\(the drives never "
+                                          f"answered in time for {STALE} cycles in a row\\)"):
         waiting._held(start)
     assert waiting.counts["late_tpdo"] == start + 1
-    watched = master()
-    watched._command(0, _Sample(), 0)
-    for k in range(1, STALE + 1):
-        watched._held(k)
+    warming = master()  # answers now and then, with runs of held cycles longer than N between
+    k = 0
+    for _ in range(20):
+        warming._command(k, _Sample(), 0)
+        for k in range(k + 1, k + 2 * STALE):
+            warming._held(k)
+        k += 1
+    assert warming.counts["late_tpdo"] == 20 * (2 * STALE - 1)
+    in_step = master()
+    for k in range(STALE):
+        in_step._command(k, _Sample(), 0)
+    for k in range(STALE, 2 * STALE):
+        in_step._held(k)
     with pytest.raises(CyclicError, match=rf"no fresh TPDO for {STALE + 1} cycles in a row \(limit {STALE}\)"):
-        watched._held(STALE + 1)
+        in_step._held(2 * STALE)
+    late = master()  # past the start: watched, in step or not
+    late._command(start, _Sample(), 0)
+    for k in range(start + 1, start + STALE + 1):
+        late._held(k)
+    with pytest.raises(CyclicError, match=f"no fresh TPDO for {STALE + 1} cycles in a row"):
+        late._held(start + STALE + 1)
 
 
 def test_delayed_tpdos_arrive_stale_and_are_not_used():

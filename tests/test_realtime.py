@@ -143,7 +143,7 @@ def test_deadlines_exact_on_grid_10000_ticks():
     assert np.array_equal(d, t0 + np.arange(10_000, dtype=np.int64) * P)
     assert c.k == 10_000 and c.deadline_ns == t0 + 10_000 * P
     assert c.overruns == 0 and c.skipped == 0
-    assert min(lat) >= 0 and max(lat) < 1_000  # slept to 60 µs before, then spun in 137 ns reads
+    assert min(lat) >= 0 and max(lat) < 1_000  # slept to 30 µs before, then spun in 137 ns reads
     assert fc.sleeps == 10_000
 
 
@@ -201,7 +201,7 @@ def test_naive_clock_drifts_deadline_clock_does_not():
     naive.start()
     lat_n = np.array([lat for _, lat in naive.ticks(n)], dtype=np.float64)
 
-    fd = FakeClock(read_ns=100, sleep_extra_ns=50_000)
+    fd = FakeClock(read_ns=100, sleep_extra_ns=25_000)
     dc = DeadlineClock(200e-6, clock_ns=fd.clock, sleep=fd.sleep)
     dc.start()
     lat_d = np.array([lat for _, lat in dc.ticks(n)], dtype=np.float64)
@@ -211,7 +211,7 @@ def test_naive_clock_drifts_deadline_clock_does_not():
     assert 49_000 < slope < 51_000
     assert lat_n[0] < 60_000 and lat_n[-1] > 90_000_000  # ~100 ms behind after 2000 ticks
     assert naive.overruns == 0  # it does not even know
-    # deadline clock: bounded (the 50 µs overshoot is inside the 60 µs spin margin)
+    # deadline clock: bounded (a 25 µs overshoot is inside the 30 µs spin margin)
     assert lat_d.max() < 1_000 and dc.overruns == 0
 
 

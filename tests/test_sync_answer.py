@@ -107,12 +107,15 @@ def test_a_sync_it_may_not_answer_goes_to_python_unanswered():
 def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_path):
     """A realtime plant serving a master over hostbus (two threads; 1 ms period, so that the
     test's own loop keeps it): 600 SYNCs on a grid, each 0-150 µs late as the test's sleeps make
-    it, an RPDO of full torque between them. The plant answers them in C, with no mismatch to
-    what its Python path latches, and each TPDO carries the position and time stamp the plant
-    recorded for that SYNC (to one count: the record is the FMU stepped exactly to the SYNC,
-    the TPDO the position carried on to it). Timing tolerance: at least half the SYNCs answered
-    in C (a SYNC read more than a period after its grid time goes to Python); without the C
-    answer none are, without the carrying-on the counts are tens off at 0.1 m/s."""
+    it, an RPDO between them with a torque that changes every cycle. The plant answers them in C,
+    with no mismatch to what its Python path latches, and each TPDO carries the position and time
+    stamp the plant recorded for that SYNC (to one count: the record is the FMU stepped exactly to
+    the SYNC, the TPDO the position carried on to it). The cyclic RPDOs wait in C for the SYNC
+    and are handled after its TPDOs, yet each torque takes effect at the SYNC after it, as
+    before. Timing tolerance: at least half the SYNCs answered and half the RPDOs held in C (a
+    SYNC read more than a period after its grid time goes to Python); without the C answer none
+    are, without the carrying-on the counts are tens off at 0.1 m/s, and an RPDO handled after
+    its SYNC would put each torque one cycle late."""
     period = 1e-3
     channel = f"answer-{uuid.uuid4().hex[:8]}"
     cfg = RunConfig(profile="fd", mode="realtime", duration=1.0, period=period, out=str(tmp_path), telemetry_hub=None,
@@ -133,7 +136,8 @@ def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_
             d.state, d.mode_of_operation_display = State.OPERATION_ENABLED, MODE_CST
         thread = threading.Thread(target=plant.serve, kwargs=dict(timeout=30), daemon=True)
         thread.start()
-        rpdo = plant.profile.message(*plant.profile.encode_rpdo(cia.CONTROLWORD_ENABLE_OPERATION, 1000, -1000)[0])
+        def torque(j):
+            return 100 + 100 * (j % 9)  # ‰, after SYNC j
         t0 = time.monotonic() + 0.05
         for k in range(n):
             while time.monotonic() < t0 + k * period:
@@ -144,7 +148,8 @@ def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_
                     tpdos.append(plant.profile.decode_tpdo(0x181, msg.data))
             while time.monotonic() < t0 + (k + 0.5) * period:
                 time.sleep(50e-6)
-            master.send(rpdo)
+            cob_id, data = plant.profile.encode_rpdo(cia.CONTROLWORD_ENABLE_OPERATION, torque(k), -torque(k))[0]
+            master.send(plant.profile.message(cob_id, data))
         time.sleep(0.01)
         while (msg := master.recv(0.01)) is not None:
             if msg.arbitration_id == 0x181:
@@ -157,6 +162,15 @@ def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_
         master.shutdown()
     assert plant.counts["sync_answer_mismatch"] == 0
     assert plant.counts["syncs_answered_in_c"] >= n // 2, plant.counts
+    assert plant.counts["rpdos_held_in_c"] >= n // 2, plant.counts
+    # a SYNC the plant did not get (its socket's queue full while the test's two threads shared
+    # the GIL for milliseconds) leaves a gap in k; the cycles next to one are not judged
+    ks = set(rows["k"].tolist())
+    judged = [i for i, k in enumerate(rows["k"].tolist()) if k - 1 in ks and k - 2 in ks]
+    assert len(judged) >= n // 2
+    for i in judged:
+        k = int(rows["k"][i])
+        assert (rows["torque_x"][i], rows["torque_y"][i]) == (torque(k - 1), -torque(k - 1)), f"cycle {k}"
     by_stamp = {int(round(r["t"] * 1e6)): r for r in rows}  # the record's t is the latch time [s]
     assert len(tpdos) >= n // 2
     for t in tpdos:

@@ -234,6 +234,13 @@ class _Profile:
         self.tpdo_has_counter = self.stamped
 
 
+    def rpdo_controlword_offsets(self) -> dict[int, tuple]:
+        """{RPDO COB-ID: the data offset of each of its node's axes' controlword}."""
+        at = _field_offsets(self.rpdo_entries)
+        offsets = tuple(at[(cia.CONTROLWORD, a)] for a in (0, 1) if (cia.CONTROLWORD, a) in at)
+        return {cob_id: offsets for cob_id in self.rpdo_cob_ids}
+
+
 class ClassicalProfile(_Profile):
     """One axis per node on classical CAN: node ``node_ids[0]`` is x, ``node_ids[1]`` is y."""
 

@@ -100,7 +100,11 @@ class DeadlineClock(_ClockBase):
     No allocation-heavy work (lists, logging) happens inside ``wait()``.
     """
 
-    def __init__(self, period_s: float, spin_ns: int = 60_000,
+    # spin_ns: 30 µs covers this VM's SCHED_FIFO wake-up (cyclictest p99 16 µs in a calm hour). The
+    # spin is CPU the loop takes from the threads on its CPU (its telemetry sender, the other
+    # role's zenoh threads, the logger): with 60 µs, once the plant answered in microseconds,
+    # the plant's zenoh puts blocked for up to 0.4 s and batches were lost (2026-12-18)
+    def __init__(self, period_s: float, spin_ns: int = 30_000,
                  clock_ns: Callable[[], int] | None = None,
                  sleep: Callable[[float], None] | None = None, catch_up: bool = False):
         super().__init__(period_s, clock_ns, sleep)

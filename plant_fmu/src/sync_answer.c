@@ -3,12 +3,17 @@
  *
  * Python arms one answer at a time: the TPDO frames with the statuswords filled in, where the
  * position, the time stamp and the SYNC counter echo go, and the FMU's outputs at
- * the grid's time of the coming SYNC (the plant stepped ahead to it). sa_wait() sleeps until
- * wake_at, polls until poll_until, then blocks until block_until, and returns the first frame to
- * come. A SYNC it answers at once: position carried on from the grid's time to the SYNC's receive
- * time exactly as Plant._extrapolated does it (same operations in the same order, IEEE double,
- * no contraction into FMAs), counts rounded as gantry_model.c rounds them. Everything else
- * (RPDOs, NMT, SDO, a SYNC it may not answer) goes back to Python, which handles it as before.
+ * the grid's time of the coming SYNC (the plant stepped ahead to it). sa_wait() blocks on the
+ * socket until wake_at, polls from then until poll_until, then blocks until block_until. A SYNC
+ * it answers at once: position carried on from the grid's time to the SYNC's receive time
+ * exactly as Plant._extrapolated does it (same operations in the same order, IEEE double, no
+ * contraction into FMAs), counts rounded as gantry_model.c rounds them.
+ *
+ * An RPDO that repeats the controlwords in force on drives in OPERATION ENABLED (the cyclic case:
+ * no transition, only a new torque) inside the synchronous window it holds back and keeps
+ * waiting: Python handles it after the SYNC's TPDOs are out, before the SYNC, as it would have
+ * before (its torque takes effect at that SYNC either way). Everything else (another RPDO, NMT,
+ * SDO, a SYNC it may not answer) goes back to Python at once, with the RPDOs held before it.
  *
  * Frames are hostbus's wire layout, a Linux struct canfd_frame cut after its data
  * (hil/can/hostbus.py); receive time stamps are SO_TIMESTAMPNS (CLOCK_REALTIME).
@@ -75,6 +80,14 @@ typedef struct {
     int32_t stamp_off[SA_MAX_TPDO];       /* of 0x1013 (U32 µs), -1: none */
     int32_t echo_off[SA_MAX_TPDO];        /* of 0x2100 (U8), -1: none */
     sa_frame tpdo[SA_MAX_TPDO];
+    /* the RPDOs it may hold back */
+    int32_t n_hold;
+    uint32_t hold_id[SA_MAX_TPDO];
+    int32_t hold_len[SA_MAX_TPDO];        /* data bytes */
+    int32_t hold_cw_off[SA_MAX_TPDO][2];  /* data offset of each axis's controlword (U16), -1: none */
+    int32_t hold_cw[SA_MAX_TPDO][2];      /* the controlword in force */
+    int64_t hold_window_us[SA_MAX_TPDO];  /* 0x1007, 0: none */
+    int64_t last_sync_us;                 /* the drives' clock at the last SYNC [µs], -1: none */
     /* what came */
     int32_t n_rx;
     int32_t more;                /* frames still queued after SA_MAX_RX */
@@ -82,6 +95,7 @@ typedef struct {
     sa_frame rx[SA_MAX_RX];
     double rx_ts[SA_MAX_RX];
     double t_read;               /* when the first of them was read */
+    int32_t sync_at;             /* rx index of the SYNC, -1: none came */
     /* the answer, if answered */
     int32_t answered;
     int64_t latch_us;
@@ -144,11 +158,35 @@ static void put_le32(uint8_t *p, uint32_t v)
     p[3] = (uint8_t)(v >> 24);
 }
 
-/* The armed answer to the SYNC in rx[0], if it may be given here: 1 sent, 0 left to Python. */
-static int answer(sa_state *s)
+/* Whether the RPDO in rx[i] may wait for the SYNC (see the head of this file). */
+static int holds(const sa_state *s, int i)
 {
-    const sa_frame *f = &s->rx[0];
-    double ts = s->rx_ts[0];
+    const sa_frame *f = &s->rx[i];
+    if (!s->armed || (f->can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG)))
+        return 0;
+    for (int r = 0; r < s->n_hold; r++) {
+        if (f->can_id != s->hold_id[r])
+            continue;
+        if (f->len != s->hold_len[r])  /* an FD frame's padding included */
+            return 0;
+        for (int a = 0; a < 2; a++) {
+            int off = s->hold_cw_off[r][a];
+            if (off >= 0 && (f->data[off] | f->data[off + 1] << 8) != s->hold_cw[r][a])
+                return 0;
+        }
+        if (s->hold_window_us[r] && s->last_sync_us >= 0
+            && (int64_t)(s->rx_ts[i] * 1e6) - s->last_sync_us > s->hold_window_us[r])
+            return 0;
+        return 1;
+    }
+    return 0;
+}
+
+/* The armed answer to the SYNC in rx[i], if it may be given here: 1 sent, 0 left to Python. */
+static int answer(sa_state *s, int i)
+{
+    const sa_frame *f = &s->rx[i];
+    double ts = s->rx_ts[i];
     if (s->at[AT_EXPECT_COUNTER] >= 0 && (f->len != 1 || f->data[0] != (uint8_t)s->at[AT_EXPECT_COUNTER]))
         return 0;
     if ((int64_t)(ts * 1e6) > s->at[AT_CHECK_AT_US])  /* the drive's monitors are Python's */
@@ -199,32 +237,46 @@ static int block(int fd, double left)
 }
 
 /* Frames that came, in s->rx[0 .. n_rx-1]: 0 none by block_until, -errno on failure. A SYNC
- * comes with what was queued behind it; it is answered (s->answered) only when nothing newer
- * than it is among them. */
+ * (rx[sync_at]) comes after the RPDOs held back for it and with what was queued behind it; it
+ * is answered (s->answered) only when no newer SYNC is among them. t_read: when the SYNC was
+ * read, else the first frame. */
 int sa_wait(sa_state *s)
 {
+    int n = 0;
     s->n_rx = s->more = s->answered = 0;
+    s->sync_at = -1;
     memset(s->tx_errno, 0, sizeof s->tx_errno);
     for (;;) {
-        int got = read_one(s, 0);
+        int got = read_one(s, n);
         if (got < 0)
             return got;
-        if (got)
+        if (got) {
+            if (n == 0)
+                s->t_read = now_s();
+            if (n + 1 < SA_MAX_RX && !is_sync(&s->rx[n]) && holds(s, n)) {
+                n++;  /* held back: wait on for the SYNC */
+                continue;
+            }
+            n++;
             break;
+        }
         double now = now_s();
         if (now >= s->wake_at && now < s->poll_until)
             continue;
         double until = now < s->wake_at ? s->wake_at : s->block_until;
-        if (now >= until)
-            return 0;
+        if (now >= until) {
+            s->n_rx = n;
+            return n;
+        }
         int rc = block(s->rx_fd, until - now);
         if (rc)
             return rc;
     }
+    s->n_rx = n;
+    if (!is_sync(&s->rx[n - 1]))
+        return n;
     s->t_read = now_s();
-    s->n_rx = 1;
-    if (!is_sync(&s->rx[0]))
-        return 1;
+    s->sync_at = n - 1;
     int newer = 0;
     while (s->n_rx < SA_MAX_RX) {
         int got = read_one(s, s->n_rx);
@@ -238,7 +290,7 @@ int sa_wait(sa_state *s)
     if (s->n_rx == SA_MAX_RX)
         s->more = 1;
     if (s->armed && !newer && !s->more)
-        s->answered = answer(s);
+        s->answered = answer(s, s->sync_at);
     s->armed = 0;
     return s->n_rx;
 }
