@@ -22,6 +22,10 @@ Realtime also steps the FMU ahead, right after a SYNC, to the grid's time of the
 earliest it can come); at that SYNC the position is carried on from there to its receive time
 for the TPDO, which goes out at once, and only then does the FMU step on to that time exactly
 (`_step_ahead`, `_extrapolated`): the physics leaves the SYNC-to-TPDO path.
+
+Realtime over hostbus, the plant waits for its frames in C (sync_answer.py, src/sync_answer.c),
+which answers the SYNC there and then, from the step ahead, before any Python runs, and holds
+back the cyclic RPDOs for Python to handle after the TPDOs are out (before the SYNC, as before).
 """
 from __future__ import annotations
 
@@ -525,9 +529,9 @@ class Plant:
         if not frames:
             return None
         at = answer.sync_at
-        if at >= 0:
-            self._armed_for = None  # the C answer disarms at every SYNC
-            self.counts["rpdos_held_in_c"] += at
+        if at >= 0 and self._armed_for is not None:  # the C answer disarms at every SYNC
+            self._armed_for = (None, *self._armed_for[1:])
+        self.counts["rpdos_held_in_c"] += max(at, 0)
         reply = answer.answer() if answer.answered else None
         items = [(c, d, t, reply if i == at else None) for i, (c, d, t) in enumerate(frames)]
         self._backlog.extend(items[1:])

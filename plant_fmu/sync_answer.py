@@ -3,12 +3,13 @@ comes, before any Python runs.
 
 Realtime runs over hostbus only. The plant's loop arms one answer per SYNC (`arm`): the TPDO
 frames as the Python path would encode them, less the position and the 0x1013 stamp, and the
-FMU's outputs at the grid's time of that SYNC (the plant has stepped ahead to it). `wait` then
-sleeps, polls and blocks in C, without the GIL, and returns the frames that came. A SYNC it may
+FMU's outputs at the grid's time of that SYNC (the plant has stepped ahead to it), and the
+cyclic RPDOs it may hold back. `wait` then blocks, polls and blocks again in C, without the
+GIL, and returns the frames that came. A SYNC it may
 answer it answers there and then: the position carried on to the SYNC's receive time exactly as
 `Plant._extrapolated` does (the plant checks every answer against its own, `counts`
-``sync_answer_mismatch``). The rest of the SYNC's work (the FMU's exact step, the torque, the
-record) stays in Python, after the TPDOs are out.
+``sync_answer_mismatch``). The rest of the SYNC's work (the RPDOs held for it, the FMU's exact
+step, the torque, the record) stays in Python, after the TPDOs are out.
 
 It does not answer, and leaves the SYNC to the Python path, when the plant has not stepped ahead
 (behind the grid, skipped ticks, faults injected), when a newer SYNC is queued behind it, when

@@ -178,3 +178,25 @@ def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_
         assert t.counter == cs.sync_counter(int(row["k"]))
         assert abs(t.position[0] - row["enc_x"]) <= 1 and abs(t.position[1] - row["enc_y"]) <= 1
     assert abs(rows["vx"][-1]) > 0.05  # it moved: carried on 100 µs at that speed is 50 counts
+
+
+def test_without_a_c_compiler_the_plant_answers_in_python(monkeypatch, tmp_path, caplog):
+    """No cc on PATH and no library in the cache: the plant says why and answers its SYNCs in
+    Python, as on the other transports."""
+    import plant_fmu.sync_answer as sa
+
+    monkeypatch.setenv("HIL_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(sa.shutil, "which", lambda name: None)
+    bus, peer = _peer_pair()
+    try:
+        cfg = RunConfig(profile="fd", mode="realtime", duration=0.01)
+        with caplog.at_level("WARNING", logger="hil.plant"):
+            assert sa.for_plant(bus, cfg, 200, 1_000_000, RESOLUTION) is None
+        assert "answered in Python" in caplog.text and "no C compiler" in caplog.text
+        monkeypatch.undo()
+        monkeypatch.setenv("HIL_CACHE_DIR", str(tmp_path))
+        assert sa.for_plant(bus, cfg, 200, 1_000_000, RESOLUTION) is not None  # with one: built
+        assert sa.library_path().parent == tmp_path
+    finally:
+        bus.shutdown()
+        peer.shutdown()
