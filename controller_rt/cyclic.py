@@ -282,12 +282,15 @@ class CyclicMaster:
             while time.monotonic_ns() < end:
                 pass
 
-    def _held(self, k: int) -> None:
-        """No fresh TPDO for cycle k: the drives keep the last command. After `stale_cycles` of
-        them in a row (25: 5 ms at 0.2 ms, CiA 402's "communication loss" as the master sees it)
-        the master quick-stops every axis and ends the run with outcome `fault`; in the run's
-        first START_TPDO_WAIT_S, until the drives have answered in time that many cycles in a
-        row, only after that long in a row."""
+    def _held(self, k: int) -> tuple[int, int]:
+        """No fresh TPDO for cycle k: the RPDO goes out with the last command (the drives keep
+        it), or with zero torque until the drives have answered in time `stale_cycles` cycles in a
+        row: a command held for cycles on end without feedback ran a cold start away (58 mm of
+        contour error before the envelope's next look, 2026-12-18). After `stale_cycles` of them in
+        a row (25: 5 ms at 0.2 ms, CiA 402's "communication loss" as the master sees it) the master
+        quick-stops every axis and ends the run with outcome `fault`; in the run's first
+        START_TPDO_WAIT_S, until the drives are in step, only after that long in a row. Returns
+        the command sent."""
         self.counts["late_tpdo"] += 1
         self._stale_run += 1
         self._fresh_run = 0
@@ -303,7 +306,9 @@ class CyclicMaster:
                                               f"{self.limits.stale_cycles} cycles in a row)"
             raise CyclicError(k, f"no fresh TPDO for {self._stale_run} cycles in a row{first} (limit "
                                  f"{limit}); quick stop sent to every axis")
-        self._send_rpdo(*self._last_cmd)  # the RPDO is cyclic: it goes out, with the last command
+        cmd = self._last_cmd if self._in_step else (0, 0)
+        self._send_rpdo(*cmd)  # the RPDO is cyclic: it goes out
+        return cmd
 
     def quick_stop(self) -> None:
         """Quick stop (controlword 0x0002) with zero torque to every axis, at once."""
@@ -349,7 +354,7 @@ class CyclicMaster:
                 tpdo = self._tpdo_times(sample, t_sync, self._t_sync_wall, t0)
                 cmd = self._command(k, sample, None)  # virtual time: the sample of cycle k is at k Ts
             else:  # a TPDO lost (a fault): the drives keep the last command
-                self._held(k)
+                cmd = self._held(k)
             t1 = time.monotonic_ns()
             self._record(k, k, core.t if sample is not None else k * core.Ts, cmd, t_sync, 0, t1 - t0, t1,
                          sample is None, tpdo=tpdo)
@@ -402,7 +407,7 @@ class CyclicMaster:
                 t = self._last_t = core.t
                 self._last_sync_ns = t_sync
             else:
-                self._held(k)
+                cmd = self._held(k)
                 t = self._time_of_held(t_sync)
             self._slow(k)
             t1 = time.monotonic_ns()
@@ -445,7 +450,7 @@ class CyclicMaster:
                 held = False
             else:
                 if prev is not None:
-                    self._held(k)
+                    cmd = self._held(k)
                 t = self._time_of_held(t_sync) if prev is not None else 0.0
                 held = prev is not None
             prev = (k, t_sync, self._t_sync_wall)

@@ -222,6 +222,31 @@ def test_communication_loss_is_watched_once_the_drives_answer_in_time():
         late._held(start + STALE + 1)
 
 
+def test_a_master_not_yet_in_step_holds_with_zero_torque():
+    """A held cycle's RPDO carries zero torque until the drives have answered in time N cycles in
+    a row, the last command from then on: a command held for cycles on end without feedback ran
+    a cold start away (58 mm of contour error before the envelope next looked, 2026-12-18). A
+    master that always held the last command fails the first check."""
+    frames = []
+
+    class Bus:
+        def send(self, msg):
+            frames.append((msg.arbitration_id, bytes(msg.data)))
+
+    profile = cs.make_profile("fd", None)
+    m = CyclicMaster(Bus(), profile, ControllerCore("arc", "circle", 2e-4), cycles=None)
+
+    def torques():
+        return profile.decode_rpdo(*frames[-1])[2]
+
+    m._last_cmd = (300, -200)  # as if the law had commanded it from one fresh sample
+    assert m._held(0) == (0, 0) and torques() == (0, 0)
+    for k in range(1, STALE + 1):
+        m._command(k, _Sample(), 0)
+    m._last_cmd = (300, -200)
+    assert m._held(STALE + 1) == (300, -200) and torques() == (300, -200)
+
+
 def test_delayed_tpdos_arrive_stale_and_are_not_used():
     record, rows, role, _ = rig_run([BUS_CASES["delay"]])
     assert record["outcome"] == "completed" and first(record)["detected_as"] == "tpdo_missing"
