@@ -179,7 +179,6 @@ class Plant:
         self._late_events = 0
         self._answer = None  # realtime over hostbus: the SYNC answered in C (sync_answer.py)
         self._armed_for = None  # (cycle, statuswords, controlwords) the C answer is armed for
-        self._cw_offsets = (None, {})  # (profile, its RPDOs' controlword offsets)
 
     # -- set-up --------------------------------------------------------------------------------
     def open_scratch(self) -> None:
@@ -266,7 +265,7 @@ class Plant:
                 if anticipate and msg[0] == cia.SYNC:
                     # a plant behind the grid answers only the newest SYNC: the master has given
                     # up on the older ones (held), and answering them would keep it behind
-                    self._overtaken = any(m[0] == cia.SYNC for m in backlog)
+                    self._overtaken = self._sync_queued()
                 self.on_frame(*msg)
             elif self._watch and self._realtime:  # nothing came: the deadlines run on
                 self.check_timers(int(time.time() * 1e6))
@@ -574,11 +573,8 @@ class Plant:
         in OPERATION ENABLED, while they repeat its controlwords in force (the cyclic case, where
         cia402 takes no transition)."""
         out = []
-        profile = self.profile
-        if self._cw_offsets[0] is not profile:
-            self._cw_offsets = (profile, profile.rpdo_controlword_offsets())
-        size = profile.rpdo_struct.size
-        for cob_id, offsets in self._cw_offsets[1].items():
+        size = self.profile.rpdo_struct.size
+        for cob_id, offsets in self.profile.rpdo_controlword_offsets.items():
             node = self.by_id.get(cob_id - cia.RPDO1_BASE)
             if node is not None and all(d.state is State.OPERATION_ENABLED for d in node.cia402):
                 out.append((cob_id, size, offsets, tuple(d.controlword for d in node.cia402), node.window_us))
@@ -596,7 +592,7 @@ class Plant:
         if self._answer is None:
             if time.time() >= due_s:
                 return
-        elif any(m[0] == cia.SYNC for m in self._backlog):
+        elif self._sync_queued():
             return
         due_us = int(round(due_s * 1e6)) - self._t0_us
         h_us = due_us - self._fmu_us
@@ -608,6 +604,10 @@ class Plant:
         fmu.do_step(h_us * 1e-6)
         self._spec = (due_us, fmu.read(), before, h_us)
         self._fmu_us = due_us
+
+    def _sync_queued(self) -> bool:
+        """A SYNC waits in the backlog (realtime): the plant is behind the grid."""
+        return any(m[0] == cia.SYNC for m in self._backlog)
 
     def _extrapolated(self, spec, latch_us: int) -> tuple:
         """The outputs at latch_us from those at the grid's time (spec[0]): position and speed

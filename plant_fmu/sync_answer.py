@@ -124,8 +124,6 @@ class SyncAnswer:
         s.fd_ok = int(bus.protocol == CanProtocol.CAN_FD)
         s.period_us, s.max_gap_us, s.resolution = period_us, max_gap_us, resolution
         self._peers: tuple = ()
-        self._fields: dict = {}
-        self._fields_of = None
         self._malformed = 0
 
     def disarm(self) -> None:
@@ -134,9 +132,7 @@ class SyncAnswer:
     def set_frames(self, profile, frames) -> None:
         """The TPDOs to answer with: `frames` [(cob_id, data)] as the Python path would send them
         (position, stamp and SYNC counter echo to be filled in)."""
-        s = self._s
-        if profile is not self._fields_of:
-            self._fields, self._fields_of = profile.tpdo_fields(), profile
+        s, fields = self._s, profile.tpdo_fields
         for i, (cob_id, data) in enumerate(frames):
             n = len(data)
             f = s.tpdo[i]
@@ -148,7 +144,7 @@ class SyncAnswer:
                 f.len, f.flags = n, 0
             ctypes.memmove(f.data, data, len(data))
             s.tpdo_size[i] = 8 + f.len
-            pos_x, pos_y, stamp, echo = self._fields[cob_id]
+            pos_x, pos_y, stamp, echo = fields[cob_id]
             s.pos_off[i][0] = -1 if pos_x is None else pos_x
             s.pos_off[i][1] = -1 if pos_y is None else pos_y
             s.stamp_off[i] = -1 if stamp is None else stamp

@@ -25,6 +25,7 @@ to ±10 V and rounds to the nearest count, so the quantisation error is at most 
 
 from __future__ import annotations
 
+import functools
 import struct
 from typing import Iterable, NamedTuple, Sequence
 
@@ -173,12 +174,11 @@ def pdo_struct(entries: Sequence[int], fd: bool) -> struct.Struct:
     """The little-endian struct of a mapping, padded to a valid CAN FD frame length."""
     fmt = "<"
     for e in entries:
-        index, bits = e >> 16, e & 0xFF
-        base = index - cia.AXIS_OFFSET if index >= cia.CONTROLWORD + cia.AXIS_OFFSET else index
+        base, _, bits = _entry_parts(e)
         try:
             fmt += _TYPES[(base, bits)]
         except KeyError:
-            raise ConfigError(f"PDO mapping entry 0x{e:08X}: object 0x{index:04X} with {bits} bits is not "
+            raise ConfigError(f"PDO mapping entry 0x{e:08X}: object 0x{e >> 16:04X} with {bits} bits is not "
                               "one the bench's cyclic path carries") from None
     size = struct.calcsize(fmt)
     padded = next(n for n in FD_LENGTHS if n >= size) if fd else size
@@ -187,13 +187,19 @@ def pdo_struct(entries: Sequence[int], fd: bool) -> struct.Struct:
     return struct.Struct(fmt + "x" * (padded - size))
 
 
+def _entry_parts(entry: int) -> tuple[int, int, int]:
+    """(the object's index on axis 0, the axis, bits) of a mapping entry."""
+    index, bits = entry >> 16, entry & 0xFF
+    axis = 1 if index >= cia.CONTROLWORD + cia.AXIS_OFFSET else 0
+    return index - cia.AXIS_OFFSET * axis, axis, bits
+
+
 def _field_offsets(entries: Sequence[int]) -> dict[tuple[int, int], int]:
-    """{(object index, local axis): byte offset} of a mapping's entries in its frame's data."""
+    """{(object index on axis 0, local axis): byte offset} of a mapping's entries in its frame's data."""
     out, offset = {}, 0
     for e in entries:
-        index, bits = e >> 16, e & 0xFF
-        axis = 1 if index >= cia.CONTROLWORD + cia.AXIS_OFFSET else 0
-        out[(index - cia.AXIS_OFFSET * axis, axis)] = offset
+        base, axis, bits = _entry_parts(e)
+        out[(base, axis)] = offset
         offset += bits // 8
     return out
 
@@ -233,7 +239,7 @@ class _Profile:
         self.tpdo_has_stamp = self.stamped and self.fd
         self.tpdo_has_counter = self.stamped
 
-
+    @functools.cached_property
     def rpdo_controlword_offsets(self) -> dict[int, tuple]:
         """{RPDO COB-ID: the data offset of each of its node's axes' controlword}."""
         at = _field_offsets(self.rpdo_entries)
@@ -286,6 +292,7 @@ class ClassicalProfile(_Profile):
         extra = (counter,) if self.stamped else ()
         return [(tx, _pack(st, tx, sw_x, position_x, *extra)), (ty, _pack(st, ty, sw_y, position_y, *extra))]
 
+    @functools.cached_property
     def tpdo_fields(self) -> dict[int, tuple]:
         """{TPDO COB-ID: (offset of x's position actual, of y's, of the 0x1013 stamp, of the
         SYNC counter echo)} in the frame's data, None where the frame has none (plant_fmu.sync_answer
@@ -346,6 +353,7 @@ class FdProfile(_Profile):
         extra = (stamp_us & 0xFFFFFFFF, counter) if self.stamped else ()
         return [(cob, _pack(self.tpdo_struct, cob, sw_x, position_x, sw_y, position_y, *extra))]
 
+    @functools.cached_property
     def tpdo_fields(self) -> dict[int, tuple]:
         at = _field_offsets(self.tpdo_entries)
         return {self.tpdo_cob_ids[0]: (at[(cia.POSITION_ACTUAL_VALUE, 0)], at[(cia.POSITION_ACTUAL_VALUE, 1)],
