@@ -11,20 +11,34 @@ realtime roles take 0.8 CPU-s a second each, so the logger is starved: on this V
 queue held 130-370 batches for the whole run and CI measured 8.6 and 12.3 MB/min of backlog, not of
 leak; the same run also ended in the envelope's stop after 15 s on a noisy host. At 0.5 ms the
 logger keeps up (0-1 batches queued) and the slope is that of what every role keeps."""
+from pathlib import Path
+
 from hil.experiments.soak import growth_mb_per_min, soak
 
 BOUND_MB_PER_MIN = 5.0
 
 
-def test_a_minute_of_realtime_keeps_every_role_s_memory_flat(tmp_path):
-    r = soak(tmp_path / "soak", minutes=1.0, every_s=2.0, after_s=15.0, port=17731, period=5e-4)
-    # the envelope may stop a run the shared host stalled (2026-12-16 22:05 UTC, heavy steal time:
-    # a 4.8 mm contour error at cycle 117,385 of 120,000; 2026-12-18 13:05 UTC, 7.9 mm at cycle
-    # 83,752); memory is this test's subject, and the slopes are those of the samples before the
-    # stop, so a stop after 30 of the 60 s (15 s of slope) still counts. The envelope stays: a
-    # gantry run away on held commands is not a state whose memory this test is about.
+def _stopped_early(r: dict) -> bool:
+    """A run the envelope ended before half of its 120,000 cycles (fewer than 15 s of slope)."""
     err = r["error"]
-    assert err is None or (err.startswith("outcome envelope") and r["cycles"] >= 60_000), err
+    return err is not None and err.startswith("outcome envelope") and (r["cycles"] or 0) < 60_000
+
+
+def test_a_minute_of_realtime_keeps_every_role_s_memory_flat(tmp_path):
+    # The envelope may stop a run the shared host stalled: a stall of the controller or the plant
+    # is integrated with the torque in force, as on a machine (2026-12-16 22:05 UTC, heavy steal
+    # time: a 4.8 mm contour error at cycle 117,385 of 120,000; 2026-12-18 13:05 UTC, 7.9 mm at
+    # cycle 83,752; CI on 2026-12-19, 3.6 mm at cycle 49,612). Memory is this test's subject, and
+    # the slopes are those of the samples before the stop, so a stop after 30 of the 60 s (15 s of
+    # slope) still counts; a stop before that is run once more. The envelope stays: a gantry run
+    # away on held commands is not a state whose memory this test is about.
+    r = soak(tmp_path / "soak", minutes=1.0, every_s=2.0, after_s=15.0, port=17731, period=5e-4)
+    if _stopped_early(r):
+        print(f"the envelope stopped the run early ({r['error']}; longest stall "
+              f"{(r['timing'] or {}).get('longest_stall_s')} s): once more")
+        r = soak(tmp_path / "soak-again", minutes=1.0, every_s=2.0, after_s=15.0, port=17731, period=5e-4)
+    err = r["error"]
+    assert err is None or (err.startswith("outcome envelope") and not _stopped_early(r)), err
     assert set(r["growth_mb_per_min"]) >= {"controller", "plant", "logger"}
     for role in ("controller", "plant", "logger"):
         slope = r["growth_mb_per_min"][role]
@@ -32,7 +46,7 @@ def test_a_minute_of_realtime_keeps_every_role_s_memory_flat(tmp_path):
         assert slope is not None and slope <= BOUND_MB_PER_MIN, (role, slope)
     assert r["lost_samples"]["total"] == 0
     assert r["indexes_match_report"] is True
-    assert (tmp_path / "soak" / "soak_rss.png").stat().st_size > 0
+    assert (Path(r["out"]) / "soak_rss.png").stat().st_size > 0
 
 
 def test_the_growth_estimate_sees_a_leak():

@@ -150,7 +150,7 @@ def soak(out: Path, minutes: float = 30.0, bus: BusConfig | None = None, port: i
     if own is not None:
         growth["logger_with_backlog"] = growth.get("logger")
         growth["logger"] = own
-    result = {"date": time.strftime("%Y-%m-%d %H:%M"), "minutes": minutes, "period_s": period, "bus": cfg.bus["interface"],
+    result = {"date": time.strftime("%Y-%m-%d %H:%M"), "out": str(out), "minutes": minutes, "period_s": period, "bus": cfg.bus["interface"],
               "samples": sampler.samples, "growth_mb_per_min": growth, "budget_mb_per_min": GROWTH_BUDGET_MB_PER_MIN,
               "lost_samples": idx.get("lost_samples"), "timing": idx.get("timing"), "cycles": idx.get("cycles"),
               "error": error, "indexes_match_report": _report_matches(out, idx)}
