@@ -156,6 +156,10 @@ class DriveNode:
             self.cia402[a].on_controlword(cw)
             self.target_torque[a] = tq
 
+    def torque_limits(self, a: int) -> tuple[int, int]:
+        """(torque offset 0x60B2, max torque 0x6072) of axis `a` [per mille]."""
+        return self._offset[a], self._max[a]
+
     def applied_torque(self, a: int) -> int:
         """The torque demand the power stage applies [‰]: nothing unless Operation Enabled in CST;
         target torque plus the torque offset 0x60B2, limited to ±0x6072 (CiA 402 torque limiting

@@ -310,6 +310,17 @@ class GantryFMU:
             self._check("fmi3GetInt32/fmi3GetFloat64(outputs)", 3)
         return e[0], e[1], r[0], r[1], r[2], r[3], r[4], r[5]
 
+    def c_hot_path(self) -> dict | None:
+        """What C code needs to run the hot path itself (plant_fmu.sync_answer): the component, the
+        FMI 2 functions' addresses and the value references, as this runner calls them; None for
+        FMI 3 (its runner is Python only)."""
+        if self.fmi_version != "2.0" or self._closed_flag:
+            return None
+        fn = {name: ctypes.cast(self._fn[f"fmi2{name}"], ctypes.c_void_p).value
+              for name in ("SetReal", "GetReal", "GetInteger", "DoStep")}
+        return {"component": self._c.value, "functions": fn, "vr_in": list(self._in_vr),
+                "vr_enc": list(self._enc_vr), "vr_out": list(self._out_vr), "n_out": self._out_n}
+
     # ------------------------------------------------------------------ parameters
 
     def set_parameter(self, name: str, value: float) -> None:

@@ -134,7 +134,8 @@ class Plant:
         self._fmu = fmu
         self.stop_requested = False
         self.counts = {"late_rpdo": 0, "bad_length": 0, "unknown_cob_id": 0, "sdo_aborts": 0, "syncs_ignored": 0,
-                       "syncs_missed": 0, "syncs_overtaken": 0, "syncs_answered_in_c": 0, "sync_answer_mismatch": 0, "rpdos_held_in_c": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
+                       "syncs_missed": 0, "syncs_overtaken": 0, "syncs_answered_in_c": 0, "sync_answer_mismatch": 0, "rpdos_held_in_c": 0,
+                       "fmu_stepped_in_c": 0, "fmu_step_mismatch": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
                        "sync_timeout": 0}
         self.unknown_ids: set[int] = set()
         self.rows = RecordWriter(Path(cfg.out) / "plant.rec" if cfg.out else None, PLANT_DTYPE)
@@ -199,6 +200,9 @@ class Plant:
                                           self.cfg.mode == "lockstep", on_event=self._event)
         if not BusConfig(**self.cfg.bus).in_process:
             self._answer = for_plant(self._bus, self.cfg, self._period_us, MAX_SYNC_GAP_US, self._resolution)
+            if self._answer is not None and not self._answer.set_fmu(self._fmu, self._volts_per_code, self.cfg.period,
+                                                                     GRID_CREEP_S):
+                log.info("plant: the FMU is stepped in Python (FMI %s: C steps FMI 2 only)", self._fmu.fmi_version)
         if self.telemetry is None:
             helpers_off_loop_cpu(self.cfg, self.cfg.plant_cpu)
             self.telemetry = RoleTelemetry(self.cfg, "plant")
@@ -388,7 +392,9 @@ class Plant:
         SO_TIMESTAMPNS on socketcan and hostbus). The FMU integrates exactly to it, so the
         position sent is the position at the time the TPDO says. `answered`: the TPDOs went out
         from the C answer (latch µs, enc_x, enc_y, read time, sent time), which latched as this
-        does; counted in `sync_answer_mismatch` where it did not."""
+        does; counted in `sync_answer_mismatch` where it did not. Its last item, where C also
+        stepped the FMU after the answer (sync_answer.CStep), replaces the FMU's steps here, and
+        is checked against them (`fmu_step_mismatch`)."""
         t_read = time.time() if answered is None else answered[3]
         overtaken, self._overtaken = self._overtaken, False
         live = [n for n in self.nodes if n.nmt_state == cia.OPERATIONAL]
@@ -441,6 +447,7 @@ class Plant:
             self.faults.at_sync(self, k)
         fmu = self._fmu
         spec, self._spec = self._spec, None
+        stepped = None if answered is None else answered[5]
         if self._stepped_from is not None:  # 1: the interval since the last SYNC
             if spec is not None and latch_us - spec[0] > self._period_us:
                 spec = None  # ticks were skipped: the FMU steps on to this SYNC exactly, not carried on
@@ -473,8 +480,11 @@ class Plant:
                     send(frame(cob_id, data))
             t_sent = time.time()
         if spec is not None and latch_us > spec[0]:  # the FMU exactly to this SYNC, the TPDO out
-            fmu.do_step((latch_us - spec[0]) * 1e-6)
-            self._outputs = fmu.read()
+            if stepped is not None and stepped.exact is not None:
+                self._outputs = stepped.exact
+            else:
+                fmu.do_step((latch_us - spec[0]) * 1e-6)
+                self._outputs = fmu.read()
             self._fmu_us = latch_us
         enc_x, enc_y, x, y, vx, vy, fx, fy = self._outputs
         late = False  # 3: the torque received since the last SYNC
@@ -502,7 +512,10 @@ class Plant:
             node.complete_quick_stop()
         self._note_enabled(k)
         if self._realtime and not self.faults and self._grid_s is not None:
-            self._step_ahead(k + 1)
+            if stepped is not None:
+                self._took_step_ahead(stepped, k, latch_us)
+            else:
+                self._step_ahead(k + 1)
         n = self.n
         row = PlantRow(k=k, t=latch_us * 1e-6, enc_x=enc_x, enc_y=enc_y, x=x, y=y, vx=vx, vy=vy, force_x=fx,
                        force_y=fy, d_x=d_x, d_y=d_y, torque_x=tx, torque_y=ty, sync_period_s=sync_period,
@@ -552,6 +565,10 @@ class Plant:
         controlwords = tuple(d.controlword for n in self.nodes for d in n.cia402)
         k = self.k
         armed = self._armed_for
+        steps = answer.steps_fmu
+        if steps:  # every pass: an RPDO handled here since the last one set a target
+            (node_x, local_x), (node_y, local_y) = self.axis_node[0], self.axis_node[1]
+            answer.set_targets(node_x.target_torque[local_x], node_y.target_torque[local_y])
         if armed is not None and armed == (k, words, controlwords):
             return
         if armed is None or armed[1] != words:
@@ -566,6 +583,14 @@ class Plant:
                 check = min((t for t in (n.next_check_us() for n in self.nodes) if t is not None), default=None)
             echo = cs.sync_counter(k)
             answer.arm(echo if counted else -1, echo, self._t0_us, self._latch_us, spec, check)
+        if steps and (armed is None or armed[0] != k or armed[1] != words):
+            # C steps the FMU only while every axis applies its torque (CST, Operation Enabled)
+            if all(w & cia.SW_DRIVE_FOLLOWS_COMMAND for w in words):
+                limits = [node.torque_limits(local) for node, local in (self.axis_node[0], self.axis_node[1])]
+                answer.arm_fmu(k, self._grid_s, self.cfg.experiment_set.disturbance(k, self.cfg.period),
+                               *zip(*limits))
+            else:
+                answer.disarm_fmu()
         self._armed_for = (k, words, controlwords)
 
     def _holds(self) -> list[tuple]:
@@ -574,35 +599,61 @@ class Plant:
         cia402 takes no transition)."""
         out = []
         size = self.profile.rpdo_struct.size
-        for cob_id, offsets in self.profile.rpdo_controlword_offsets.items():
+        for cob_id, (offsets, torques) in self.profile.rpdo_fields.items():
             node = self.by_id.get(cob_id - cia.RPDO1_BASE)
             if node is not None and all(d.state is State.OPERATION_ENABLED for d in node.cia402):
-                out.append((cob_id, size, offsets, tuple(d.controlword for d in node.cia402), node.window_us))
+                out.append((cob_id, size, offsets, tuple(d.controlword for d in node.cia402), node.window_us,
+                            torques, node.axes))
         return out
 
     # -- stepping ahead (realtime) ----------------------------------------------------------------
-    def _step_ahead(self, k_next: int) -> None:
-        """Step the FMU, with the inputs just applied, to the grid's time of SYNC k_next, the
-        earliest it can come: the interval's physics then leaves the path from that SYNC to its
-        TPDO. Skipped when the plant is behind (the work would only be added to its cycle): the
-        next SYNC is queued already, or, answering in Python, its time has passed (answering in
-        C, a late SYNC is still answered at once from the step ahead); and when that time is off
-        by more than two periods (a step of the wall clock)."""
+    def _step_ahead_to(self, k_next: int) -> tuple[int, int] | None:
+        """(due µs, step µs) of the step ahead to the grid's time of SYNC k_next, the earliest it
+        can come, or None where none is to be taken: the plant is behind (the work would only be
+        added to its cycle), the next SYNC is queued already, or, answering in Python, its time
+        has passed (answering in C, a late SYNC is still answered at once from the step ahead);
+        that time is off by more than two periods (a step of the wall clock)."""
         due_s = self._grid_s + k_next * self.cfg.period
         if self._answer is None:
             if time.time() >= due_s:
-                return
+                return None
         elif self._sync_queued():
-            return
+            return None
         due_us = int(round(due_s * 1e6)) - self._t0_us
         h_us = due_us - self._fmu_us
-        if not 0 < h_us <= 2 * self._period_us:
+        return (due_us, h_us) if 0 < h_us <= 2 * self._period_us else None
+
+    def _step_ahead(self, k_next: int) -> None:
+        """Step the FMU, with the inputs just applied, to the grid's time of SYNC k_next: the
+        interval's physics then leaves the path from that SYNC to its TPDO."""
+        step = self._step_ahead_to(k_next)
+        if step is None:
             return
+        due_us, h_us = step
         fmu = self._fmu
         before = self._outputs
         fmu.set_inputs(*self._inputs)
         fmu.do_step(h_us * 1e-6)
         self._spec = (due_us, fmu.read(), before, h_us)
+        self._fmu_us = due_us
+
+    def _took_step_ahead(self, stepped, k: int, latch_us: int) -> None:
+        """The FMU as C stepped it after answering SYNC k (sync_answer.CStep): the step ahead,
+        checked against the one this plant would have taken, from the same grid, with the same
+        inputs; where C did not step ahead and this plant would, it does."""
+        want = self._step_ahead_to(k + 1)
+        got = None if stepped.ahead is None else (stepped.ahead[0], stepped.ahead[2])
+        if want != got or stepped.grid_s != self._grid_s or (got is not None and stepped.inputs != self._inputs):
+            self.counts["fmu_step_mismatch"] += 1
+            log.error("plant: cycle %d: C stepped the FMU ahead by %s from grid %r with inputs %s, the plant would by "
+                      "%s from %r with %s", k, got, stepped.grid_s, stepped.inputs, want, self._grid_s, self._inputs)
+        if stepped.ahead is None:
+            if want is not None:
+                self._step_ahead(k + 1)
+            return
+        self.counts["fmu_stepped_in_c"] += 1
+        due_us, out, h_us = stepped.ahead
+        self._spec = (due_us, out, self._outputs, h_us)
         self._fmu_us = due_us
 
     def _sync_queued(self) -> bool:

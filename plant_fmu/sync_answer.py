@@ -30,6 +30,8 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+from typing import NamedTuple
+
 from can import CanProtocol
 
 from hil.can.hostbus import CANFD_BRS, CANFD_FDF, FD_PADDED, HostBus
@@ -68,7 +70,17 @@ class _State(ctypes.Structure):
                 ("n_rx", _i32), ("more", _i32), ("malformed", _i32),
                 ("rx", _Frame * MAX_RX), ("rx_ts", _d * MAX_RX), ("t_read", _d), ("sync_at", _i32),
                 ("answered", _i32), ("latch_us", _i64), ("enc_x", _i32), ("enc_y", _i32),
-                ("t_sent", _d), ("tx_errno", _i32 * MAX_TX)]
+                ("t_sent", _d), ("tx_errno", _i32 * MAX_TX),
+                ("fmu_armed", _i32), ("n_out", _i32), ("fmu", ctypes.c_void_p),
+                ("set_real", ctypes.c_void_p), ("get_real", ctypes.c_void_p), ("get_integer", ctypes.c_void_p),
+                ("do_step", ctypes.c_void_p), ("vr_in", ctypes.c_uint32 * 4), ("vr_enc", ctypes.c_uint32 * 2),
+                ("vr_out", ctypes.c_uint32 * 6), ("fmu_time", _d), ("k", _i64),
+                ("grid_s", _d), ("period_s", _d), ("creep_s", _d), ("target", _i32 * 2),
+                ("torque_offset", _i32 * 2), ("torque_max", _i32 * 2), ("volts_per_code", _d * 2),
+                ("disturbance", _d * 2), ("hold_tq_off", (_i32 * 2) * MAX_TPDO), ("hold_axis", (_i32 * 2) * MAX_TPDO),
+                ("stepped", _i32), ("fmu_status", _i32), ("exact_enc", _i32 * 2), ("ahead_enc", _i32 * 2),
+                ("exact_out", _d * 6), ("ahead_out", _d * 6), ("inputs", _d * 4), ("grid_after", _d),
+                ("ahead_due_us", _i64), ("ahead_h_us", _i64)]
 
 
 # -ffp-contract=off: no fused multiply-add, so that the extrapolation rounds as Python's does
@@ -112,6 +124,23 @@ def _load():
     return lib
 
 
+class CStep(NamedTuple):
+    """The FMU as C stepped it after its answer: `exact` the outputs at the SYNC (stepped exactly
+    to it; None: not stepped, the SYNC was not after the grid's time), `ahead` (due µs, outputs,
+    step µs) of the step ahead (None: not stepped), the step ahead's `inputs`, the grid after the
+    SYNC and the FMU's time after both."""
+
+    exact: tuple | None
+    ahead: tuple | None
+    inputs: tuple
+    grid_s: float
+    fmu_time: float
+
+
+def _outputs(enc, out) -> tuple:
+    return enc[0], enc[1], out[0], out[1], out[2], out[3], out[4], out[5]
+
+
 class SyncAnswer:
     """The C answer on `bus` (a bare HostBus) for the TPDO layout of `profile`."""
 
@@ -125,9 +154,28 @@ class SyncAnswer:
         s.period_us, s.max_gap_us, s.resolution = period_us, max_gap_us, resolution
         self._peers: tuple = ()
         self._malformed = 0
+        self.steps_fmu = False
+
+    def set_fmu(self, fmu, volts_per_code, period_s: float, creep_s: float) -> bool:
+        """Step `fmu` (plant_fmu.fmu.GantryFMU) in C after each answer where `arm_fmu` arms it:
+        True if it can (FMI 2), False if Python steps it."""
+        hot = fmu.c_hot_path()
+        if hot is None:
+            return False
+        s, fn = self._s, hot["functions"]
+        s.fmu, s.set_real, s.get_real, s.get_integer, s.do_step = (hot["component"], fn["SetReal"], fn["GetReal"],
+                                                                    fn["GetInteger"], fn["DoStep"])
+        s.vr_in[:], s.vr_enc[:], s.n_out = hot["vr_in"], hot["vr_enc"], hot["n_out"]
+        for i, vr in enumerate(hot["vr_out"]):
+            s.vr_out[i] = vr
+        s.volts_per_code[:] = volts_per_code
+        s.period_s, s.creep_s = period_s, creep_s
+        self._fmu = fmu
+        self.steps_fmu = True
+        return True
 
     def disarm(self) -> None:
-        self._s.armed = 0
+        self._s.armed = self._s.fmu_armed = 0
 
     def set_frames(self, profile, frames) -> None:
         """The TPDOs to answer with: `frames` [(cob_id, data)] as the Python path would send them
@@ -154,14 +202,17 @@ class SyncAnswer:
 
     def set_holds(self, holds, last_sync_us: int | None) -> None:
         """The RPDOs that may wait for the SYNC: `holds` [(cob_id, data bytes, controlword
-        offsets, the controlwords in force, synchronous window µs or 0)]; `last_sync_us` the
-        drives' clock at the last SYNC (None: none yet)."""
+        offsets, the controlwords in force, synchronous window µs or 0, target torque offsets, the
+        gantry axis of each)]; `last_sync_us` the drives' clock at the last SYNC (None: none yet)."""
         s = self._s
-        for i, (cob_id, size, offsets, words, window_us) in enumerate(holds):
+        for i, (cob_id, size, offsets, words, window_us, torque_offsets, axes) in enumerate(holds):
             s.hold_id[i], s.hold_len[i], s.hold_window_us[i] = cob_id, size, window_us
             for a in (0, 1):
-                s.hold_cw_off[i][a] = offsets[a] if a < len(offsets) else -1
-                s.hold_cw[i][a] = words[a] if a < len(words) else 0
+                local = a < len(offsets)
+                s.hold_cw_off[i][a] = offsets[a] if local else -1
+                s.hold_cw[i][a] = words[a] if local else 0
+                s.hold_tq_off[i][a] = torque_offsets[a] if local else -1
+                s.hold_axis[i][a] = axes[a] if local else -1
         s.n_hold = len(holds)
         s.last_sync_us = -1 if last_sync_us is None else last_sync_us
 
@@ -187,6 +238,23 @@ class SyncAnswer:
                    NEVER_US if check_at_us is None else check_at_us, out[0], out[1], echo)
         s.spec[:] = (out[2], out[3], out[4], out[5], before[4], before[5])
         s.armed = 1
+
+    def arm_fmu(self, k: int, grid_s: float, disturbance, torque_offset, torque_max) -> None:
+        """Step the FMU after the coming SYNC's answer (with the answer armed): `k` the cycle it
+        opens, `grid_s` the plant's grid before it, `disturbance` (d_x, d_y) from it on, each
+        axis's 0x60B2 and 0x6072; the targets in force follow with `set_targets`."""
+        s = self._s
+        s.k, s.grid_s, s.fmu_time = k, grid_s, self._fmu.time
+        s.disturbance[:], s.torque_offset[:], s.torque_max[:] = disturbance, torque_offset, torque_max
+        s.fmu_armed = 1
+
+    def disarm_fmu(self) -> None:
+        self._s.fmu_armed = 0
+
+    def set_targets(self, x: int, y: int) -> None:
+        """Each axis's target torque in force (the RPDOs the plant handled since the last SYNC)."""
+        s = self._s
+        s.target[0], s.target[1] = x, y
 
     def wait(self, wake_at: float, poll_until: float, block_until: float) -> list[tuple]:
         """Block until `wake_at`, poll until `poll_until`, block until `block_until` (wall-clock
@@ -229,10 +297,20 @@ class SyncAnswer:
     def more(self) -> bool:
         return bool(self._s.more)
 
-    def answer(self) -> tuple[int, int, int, float, float]:
-        """(latch µs, enc_x, enc_y, read time, sent time) of the SYNC just answered."""
+    def answer(self) -> tuple:
+        """(latch µs, enc_x, enc_y, read time, sent time, CStep or None) of the SYNC just
+        answered; FMUError if a step of the FMU failed."""
         s = self._s
-        return s.latch_us, s.enc_x, s.enc_y, s.t_read, s.t_sent
+        step = None
+        if s.fmu_status > 1:
+            self._fmu._check("fmi2DoStep/fmi2GetReal after the SYNC's answer", s.fmu_status)
+        stepped = s.stepped
+        if stepped & 4:
+            step = CStep(_outputs(s.exact_enc, s.exact_out) if stepped & 1 else None,
+                         (s.ahead_due_us, _outputs(s.ahead_enc, s.ahead_out), s.ahead_h_us) if stepped & 2 else None,
+                         tuple(s.inputs), s.grid_after, s.fmu_time)
+            self._fmu.time = s.fmu_time
+        return s.latch_us, s.enc_x, s.enc_y, s.t_read, s.t_sent, step
 
 
 def for_plant(bus, cfg, period_us: int, max_gap_us: int, resolution: float) -> SyncAnswer | None:

@@ -4,6 +4,7 @@ import threading
 import time
 import types
 import uuid
+from dataclasses import replace
 
 import can
 import numpy as np
@@ -13,7 +14,8 @@ from hil.can import schedule as cs
 from hil.can.bus import open_bus
 from hil.config import BusConfig, RunConfig
 from plant_fmu.cia402 import MODE_CST, State
-from plant_fmu.plant import Plant
+import hil.config
+from plant_fmu.plant import Plant, _NoBus
 from plant_fmu.sync_answer import SyncAnswer
 
 RESOLUTION = 1e-7  # m per count
@@ -55,7 +57,7 @@ def test_the_c_answer_carries_the_position_on_exactly_as_the_plant_does():
             master.send(can.Message(arbitration_id=cia.SYNC, data=[echo], is_extended_id=False))
             frames = answer.wait(0.0, time.time() + 0.01, time.time() + 0.5)
             assert frames and frames[0][0] == cia.SYNC and answer.answered, f"SYNC {i} not answered"
-            latch_us, enc_x, enc_y, _, _ = answer.answer()
+            latch_us, enc_x, enc_y, _, _, _ = answer.answer()
             assert latch_us == int(round(frames[0][2] * 1e6)) - t0_us
             want = Plant._extrapolated(fake, spec, latch_us)
             assert (enc_x, enc_y) == want[:2], f"case {i}: C {enc_x, enc_y}, Python {want[:2]}"
@@ -104,7 +106,40 @@ def test_a_sync_it_may_not_answer_goes_to_python_unanswered():
         master.shutdown()
 
 
-def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_path):
+def _operational(plant) -> None:
+    """The fd drive in OPERATIONAL, Operation Enabled in CST, counting its SYNCs, stamped TPDOs."""
+    node = plant.nodes[0]
+    node.nmt_state = cia.OPERATIONAL
+    node.values[(cia.SYNC_COUNTER_OVERFLOW_VALUE, 0)] = cs.SYNC_COUNTER_OVERFLOW
+    node.stamped = True
+    plant.profile = cs.make_profile("fd", None, stamped=True)
+    for d in node.cia402:
+        d.state, d.mode_of_operation_display = State.OPERATION_ENABLED, MODE_CST
+
+
+def _replayed(cfg, seen) -> np.ndarray:
+    """The frames a plant handled, at the times it received them, through a plant that steps its
+    FMU in Python, with the same policy (stepping ahead unless the served plant did not, as
+    when a newer SYNC was queued): its record."""
+    plant = Plant(replace(cfg, out=None), bus=_NoBus())
+    plant.open_scratch()
+    _operational(plant)
+    plant._answer = types.SimpleNamespace(steps_fmu=False)  # the policy of a plant answering in C
+    skip = [False]
+    plant._sync_queued = lambda: skip[0]
+    try:
+        for cob_id, data, ts, stepped_ahead in seen:
+            skip[0] = not stepped_ahead
+            plant.on_frame(cob_id, data, ts)
+        return plant.record()
+    finally:
+        plant.close()
+
+
+PHYSICS = ("k", "t", "enc_x", "enc_y", "x", "y", "vx", "vy", "force_x", "force_y", "d_x", "d_y", "torque_x", "torque_y")
+
+
+def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_path, monkeypatch):
     """A realtime plant serving a master over hostbus (two threads; 1 ms period, so that the
     test's own loop keeps it): 600 SYNCs on a grid, each 0-150 µs late as the test's sleeps make
     it, an RPDO between them with a torque that changes every cycle. The plant answers them in C,
@@ -115,25 +150,35 @@ def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_
     before. Timing tolerance: at least half the SYNCs answered and half the RPDOs held in C (a
     SYNC read more than a period after its grid time goes to Python); without the C answer none
     are, without the carrying-on the counts are tens off at 0.1 m/s, and an RPDO handled after
-    its SYNC would put each torque one cycle late."""
+    its SYNC would put each torque one cycle late.
+
+    C also steps the FMU after each answer (exactly to the SYNC, then ahead with the torque of
+    the RPDO it held and the disturbance of set 3, switched on and off within the run): the
+    record equals, to the bit, that of the same frames at the same times through a plant that
+    steps its FMU in Python. (With C's step ahead using the torque in force instead of the held
+    one, or no disturbance, the records differ.)"""
     period = 1e-3
+    monkeypatch.setattr(hil.config, "SET3_ON_S", 0.2)
+    monkeypatch.setattr(hil.config, "SET3_OFF_S", 0.4)
     channel = f"answer-{uuid.uuid4().hex[:8]}"
     cfg = RunConfig(profile="fd", mode="realtime", duration=1.0, period=period, out=str(tmp_path), telemetry_hub=None,
-                    bus=BusConfig(interface="hostbus", channel=channel).to_dict()).validate()
+                    set=3, bus=BusConfig(interface="hostbus", channel=channel).to_dict()).validate()
     master = open_bus(BusConfig(**cfg.bus))
     plant = Plant(cfg, bus=open_bus(BusConfig(**cfg.bus)))
     n = 600
     tpdos = []
     try:
         plant.open()
-        assert plant._answer is not None
-        node = plant.nodes[0]
-        node.nmt_state = cia.OPERATIONAL
-        node.values[(cia.SYNC_COUNTER_OVERFLOW_VALUE, 0)] = cs.SYNC_COUNTER_OVERFLOW
-        node.stamped = True
-        plant.profile = cs.make_profile("fd", None, stamped=True)
-        for d in node.cia402:
-            d.state, d.mode_of_operation_display = State.OPERATION_ENABLED, MODE_CST
+        assert plant._answer is not None and plant._answer.steps_fmu
+        _operational(plant)
+        seen = []  # what the plant handled, and after each SYNC whether it had stepped ahead
+        handle = plant.on_frame
+
+        def on_frame(cob_id, data, ts, answered=None):
+            handle(cob_id, data, ts, answered)
+            seen.append((cob_id, bytes(data), ts, cob_id == cia.SYNC and plant._spec is not None))
+
+        plant.on_frame = on_frame
         thread = threading.Thread(target=plant.serve, kwargs=dict(timeout=30), daemon=True)
         thread.start()
         def torque(j):
@@ -160,9 +205,15 @@ def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_
     finally:
         plant.close()
         master.shutdown()
-    assert plant.counts["sync_answer_mismatch"] == 0
+    assert plant.counts["sync_answer_mismatch"] == 0 and plant.counts["fmu_step_mismatch"] == 0, plant.counts
     assert plant.counts["syncs_answered_in_c"] >= n // 2, plant.counts
     assert plant.counts["rpdos_held_in_c"] >= n // 2, plant.counts
+    assert plant.counts["fmu_stepped_in_c"] >= n // 2, plant.counts
+    again = _replayed(cfg, seen)
+    assert len(again) == len(rows) and set(rows["d_y"].tolist()) == {0.0, hil.config.SET3_DISTURBANCE_V}
+    for name in PHYSICS:
+        differ = np.flatnonzero(rows[name] != again[name])
+        assert differ.size == 0, f"{name} differs from cycle {rows['k'][differ[0]]} on: {rows[name][differ[0]]!r} against {again[name][differ[0]]!r}"
     # a SYNC the plant did not get (its socket's queue full while the test's two threads shared
     # the GIL for milliseconds) leaves a gap in k; the cycles next to one are not judged
     ks = set(rows["k"].tolist())

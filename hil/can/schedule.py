@@ -240,11 +240,13 @@ class _Profile:
         self.tpdo_has_counter = self.stamped
 
     @functools.cached_property
-    def rpdo_controlword_offsets(self) -> dict[int, tuple]:
-        """{RPDO COB-ID: the data offset of each of its node's axes' controlword}."""
+    def rpdo_fields(self) -> dict[int, tuple]:
+        """{RPDO COB-ID: (the data offset of each of its node's axes' controlword (U16), of each
+        one's target torque (I16))} (plant_fmu.sync_answer reads them in C)."""
         at = _field_offsets(self.rpdo_entries)
-        offsets = tuple(at[(cia.CONTROLWORD, a)] for a in (0, 1) if (cia.CONTROLWORD, a) in at)
-        return {cob_id: offsets for cob_id in self.rpdo_cob_ids}
+        axes = [a for a in (0, 1) if (cia.CONTROLWORD, a) in at]
+        fields = (tuple(at[(cia.CONTROLWORD, a)] for a in axes), tuple(at[(cia.TARGET_TORQUE, a)] for a in axes))
+        return {cob_id: fields for cob_id in self.rpdo_cob_ids}
 
 
 class ClassicalProfile(_Profile):

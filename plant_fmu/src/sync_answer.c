@@ -15,6 +15,12 @@
  * before (its torque takes effect at that SYNC either way). Everything else (another RPDO, NMT,
  * SDO, a SYNC it may not answer) goes back to Python at once, with the RPDOs held before it.
  *
+ * Where Python arms it for that too (FMI 2), it then steps the FMU as Plant.on_sync would, with
+ * the FMU's own functions: exactly to the SYNC with the inputs in force, then, with the torques
+ * of the RPDOs it held for the SYNC (or those in force) and the cycle's disturbance as inputs,
+ * ahead to the grid's time of the next SYNC (Plant._step_ahead: the same grid, the same times,
+ * the same checks). Python takes the FMU's outputs from here and checks the inputs and times.
+ *
  * Frames are hostbus's wire layout, a Linux struct canfd_frame cut after its data
  * (hil/can/hostbus.py); receive time stamps are SO_TIMESTAMPNS (CLOCK_REALTIME).
  */
@@ -50,6 +56,12 @@ enum {
     AT_ECHO,            /* the SYNC counter echo 0x2100 in the TPDO */
     AT_N
 };
+
+/* the FMI 2 functions the plant's FMU exports (fmi2Functions.h; fmi2Status and fmi2Boolean are int) */
+typedef int (*fmi2_set_real)(void *, const uint32_t *, size_t, const double *);
+typedef int (*fmi2_get_real)(void *, const uint32_t *, size_t, double *);
+typedef int (*fmi2_get_integer)(void *, const uint32_t *, size_t, int32_t *);
+typedef int (*fmi2_do_step)(void *, double, double, int);
 
 typedef struct {
     uint32_t can_id;
@@ -102,6 +114,33 @@ typedef struct {
     int32_t enc_x, enc_y;
     double t_sent;
     int32_t tx_errno[SA_MAX_TX]; /* 0, EAGAIN (that peer's queue was full) or why the send failed */
+    /* the FMU: stepped here after the answer while fmu_armed (GantryFMU's component and functions) */
+    int32_t fmu_armed;
+    int32_t n_out;               /* real outputs: x, y, vx, vy (, force_x, force_y) */
+    void *fmu;
+    fmi2_set_real set_real;
+    fmi2_get_real get_real;
+    fmi2_get_integer get_integer;
+    fmi2_do_step do_step;
+    uint32_t vr_in[4], vr_enc[2], vr_out[6];
+    double fmu_time;             /* GantryFMU.time: the FMU's communication point [s] */
+    int64_t k;                   /* the cycle the coming SYNC opens */
+    double grid_s, period_s, creep_s;  /* Plant._grid_s before this SYNC, the period, GRID_CREEP_S */
+    int32_t target[2];           /* each axis's target torque in force [per mille] */
+    int32_t torque_offset[2], torque_max[2];  /* 0x60B2, 0x6072 */
+    double volts_per_code[2];    /* the FMU's volts per per-mille of torque demand */
+    double disturbance[2];       /* d_x, d_y [V] from this SYNC on */
+    int32_t hold_tq_off[SA_MAX_TPDO][2];  /* data offset of each axis's target torque (I16), -1: none */
+    int32_t hold_axis[SA_MAX_TPDO][2];    /* the gantry axis of each, -1: none */
+    /* bit 2: it stepped the FMU after the answer, bit 0: exactly to the SYNC, bit 1: ahead;
+     * fmu_status > 1: a step failed */
+    int32_t stepped;
+    int32_t fmu_status;
+    int32_t exact_enc[2], ahead_enc[2];
+    double exact_out[6], ahead_out[6];
+    double inputs[4];            /* u_x, u_y, d_x, d_y of the step ahead */
+    double grid_after;           /* Plant._grid_s after this SYNC */
+    int64_t ahead_due_us, ahead_h_us;
 } sa_state;
 
 static double now_s(void)
@@ -227,6 +266,70 @@ static int answer(sa_state *s, int i)
     return 1;
 }
 
+static int read_outputs(sa_state *s, int32_t enc[2], double out[6])
+{
+    int st = s->get_integer(s->fmu, s->vr_enc, 2, enc);
+    int st2 = s->get_real(s->fmu, s->vr_out, (size_t)s->n_out, out);
+    return st > st2 ? st : st2;
+}
+
+static int16_t get_le16(const uint8_t *p)
+{
+    return (int16_t)(uint16_t)(p[0] | p[1] << 8);
+}
+
+/* After the answer to the SYNC in rx[i]: the FMU as Plant.on_sync and Plant._step_ahead step it. */
+static void step_fmu(sa_state *s, int i)
+{
+    int st;
+    s->stepped = 4;
+    int64_t fmu_us = s->at[AT_DUE_US];
+    if (s->latch_us > fmu_us) {  /* 1: exactly to the SYNC, with the inputs in force */
+        double h = (double)(s->latch_us - fmu_us) * 1e-6;
+        if ((st = s->do_step(s->fmu, s->fmu_time, h, 1)) > 1 || (st = read_outputs(s, s->exact_enc, s->exact_out)) > 1) {
+            s->fmu_status = st;
+            return;
+        }
+        s->fmu_time += h;
+        fmu_us = s->latch_us;
+        s->stepped |= 1;
+    }
+    int64_t target[2] = {s->target[0], s->target[1]};
+    for (int j = 0; j < i; j++) {  /* 3: the RPDOs held for this SYNC, in order (the last counts) */
+        for (int r = 0; r < s->n_hold; r++) {
+            if (s->rx[j].can_id != s->hold_id[r])
+                continue;
+            for (int a = 0; a < 2; a++)
+                if (s->hold_axis[r][a] >= 0)
+                    target[s->hold_axis[r][a]] = get_le16(s->rx[j].data + s->hold_tq_off[r][a]);
+        }
+    }
+    for (int a = 0; a < 2; a++) {  /* DriveNode.applied_torque, then the power stage */
+        int64_t demand = target[a] + s->torque_offset[a], limit = s->torque_max[a];
+        int64_t applied = demand > limit ? limit : demand < -limit ? -limit : demand;
+        s->inputs[a] = (double)applied * s->volts_per_code[a];
+        s->inputs[2 + a] = s->disturbance[a];
+    }
+    double grid = s->rx_ts[i] - (double)s->k * s->period_s;  /* Plant.on_sync's grid */
+    double g = s->grid_s + s->creep_s;
+    s->grid_after = grid < g ? grid : g;
+    double due_s = s->grid_after + (double)(s->k + 1) * s->period_s;  /* Plant._step_ahead */
+    int64_t due_us = (int64_t)nearbyint(due_s * 1e6) - s->at[AT_T0_US];
+    int64_t h_us = due_us - fmu_us;
+    if (!(0 < h_us && h_us <= 2 * s->period_us))
+        return;
+    double h = (double)h_us * 1e-6;
+    if ((st = s->set_real(s->fmu, s->vr_in, 4, s->inputs)) > 1 || (st = s->do_step(s->fmu, s->fmu_time, h, 1)) > 1
+        || (st = read_outputs(s, s->ahead_enc, s->ahead_out)) > 1) {
+        s->fmu_status = st;
+        return;
+    }
+    s->fmu_time += h;
+    s->ahead_due_us = due_us;
+    s->ahead_h_us = h_us;
+    s->stepped |= 2;
+}
+
 /* Block until a datagram is queued on fd or `left` seconds have passed: 0, or -errno (EINTR: a
  * signal, Ctrl-C, goes back to Python, which handles it). */
 static int block(int fd, double left)
@@ -243,7 +346,7 @@ static int block(int fd, double left)
 int sa_wait(sa_state *s)
 {
     int n = 0;
-    s->n_rx = s->more = s->answered = 0;
+    s->n_rx = s->more = s->answered = s->stepped = s->fmu_status = 0;
     s->sync_at = -1;
     memset(s->tx_errno, 0, sizeof s->tx_errno);
     for (;;) {
@@ -291,7 +394,9 @@ int sa_wait(sa_state *s)
         s->more = 1;
     if (s->armed && !newer && !s->more)
         s->answered = answer(s, s->sync_at);
-    s->armed = 0;
+    if (s->answered && s->fmu_armed)
+        step_fmu(s, s->sync_at);
+    s->armed = s->fmu_armed = 0;
     return s->n_rx;
 }
 
