@@ -20,7 +20,7 @@ from hil.rt.clock import DeadlineClock, NaiveClock
 from hil.rt.setup import SetupStep, format_setup
 
 P = 200_000  # 200 µs in ns
-STEP_NAMES = ["sched_fifo", "mlockall", "affinity", "timer_slack", "gc"]
+STEP_NAMES = ["sched_fifo", "mlockall", "affinity", "timer_slack", "gc", "cpu_latency"]
 
 
 class FakeClock:
@@ -56,7 +56,7 @@ def test_setup_one_step_per_feature_never_raises(restore_rt):
     steps = rt.setup_realtime(priority=10, cpu=0, lock_memory=True, freeze_gc=True)
     assert [s.name for s in steps] == STEP_NAMES
     assert all(isinstance(s, SetupStep) and isinstance(s.detail, str) for s in steps)
-    gc_step = steps[-1]
+    gc_step = steps[4]
     assert gc_step.ok and not gc.isenabled()
     rt.restore()
     assert gc.isenabled()
@@ -65,11 +65,11 @@ def test_setup_one_step_per_feature_never_raises(restore_rt):
 
 
 def test_setup_not_requested_steps():
-    steps = rt.setup_realtime(priority=None, cpu=None, lock_memory=False, freeze_gc=False)
+    steps = rt.setup_realtime(priority=None, cpu=None, lock_memory=False, freeze_gc=False, cpu_latency_us=None)
     try:
         assert [s.name for s in steps] == STEP_NAMES
         by = {s.name: s for s in steps}
-        for name in ("sched_fifo", "mlockall", "affinity", "gc"):
+        for name in ("sched_fifo", "mlockall", "affinity", "gc", "cpu_latency"):
             assert by[name].ok and by[name].detail.startswith("not requested")
         assert gc.isenabled()
     finally:
@@ -92,20 +92,38 @@ def test_setup_refused_steps_warn(monkeypatch, caplog, restore_rt):
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
     monkeypatch.setattr(os, "sched_setaffinity", refuse)
     monkeypatch.setattr(rt, "_libc", lambda: FakeLibc())
+    monkeypatch.setattr(rt, "CPU_DMA_LATENCY", "/nonexistent/cpu_dma_latency")
     with caplog.at_level(logging.WARNING, logger="hil.realtime"):
         steps = rt.setup_realtime(priority=80, cpu=1)
     assert [s.name for s in steps] == STEP_NAMES
     by = {s.name: s for s in steps}
-    for name in ("sched_fifo", "mlockall", "affinity", "timer_slack"):
+    for name in ("sched_fifo", "mlockall", "affinity", "timer_slack", "cpu_latency"):
         assert not by[name].ok, name
     assert "PermissionError" in by["sched_fifo"].detail
     assert "ENOMEM" in by["mlockall"].detail
     assert "EINVAL" in by["timer_slack"].detail
     assert by["gc"].ok
+    assert "FileNotFoundError" in by["cpu_latency"].detail and "halt" in by["cpu_latency"].detail
     warned = [r for r in caplog.records if r.name == "hil.realtime" and r.levelno == logging.WARNING]
-    assert len(warned) == 4
+    assert len(warned) == 5
     report = format_setup(steps)
-    assert "4 of 5 steps REFUSED" in report and report.count("[WARN]") == 4
+    assert "5 of 6 steps REFUSED" in report and report.count("[WARN]") == 5
+
+
+def test_setup_holds_the_cpu_latency_until_restore(monkeypatch, tmp_path, restore_rt):
+    """The PM QoS request is the value written to the file, held while it stays open: 0 as an
+    int32, the file open until restore() and closed then."""
+    qos = tmp_path / "cpu_dma_latency"
+    qos.write_bytes(b"")
+    monkeypatch.setattr(rt, "CPU_DMA_LATENCY", str(qos))
+    steps = rt.setup_realtime(priority=None, freeze_gc=False)
+    by = {s.name: s for s in steps}
+    assert by["cpu_latency"].ok and "0 µs held" in by["cpu_latency"].detail
+    assert qos.read_bytes() == (0).to_bytes(4, "little")
+    fd = rt._saved["pm_qos"]
+    assert os.readlink(f"/proc/self/fd/{fd}") == str(qos)
+    rt.restore()
+    assert not os.path.exists(f"/proc/self/fd/{fd}") or os.readlink(f"/proc/self/fd/{fd}") != str(qos)
 
 
 def test_setup_libc_missing(monkeypatch, restore_rt):
@@ -122,7 +140,7 @@ def test_setup_libc_missing(monkeypatch, restore_rt):
 def test_realtime_context_manager_restores_gc():
     assert gc.isenabled()
     with rt.realtime(priority=None, lock_memory=False) as steps:
-        assert len(steps) == 5
+        assert len(steps) == 6
         assert not gc.isenabled()
     assert gc.isenabled()
 

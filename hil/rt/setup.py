@@ -1,7 +1,7 @@
 """Real-time set-up of the controller process and the clocks of its 0.2 ms loop.
 
 `setup_realtime` tunes the calling thread/process (SCHED_FIFO, mlockall, CPU affinity, 1 ns timer
-slack, frozen and disabled gc). Every step degrades to a warning: nothing here raises because the
+slack, frozen and disabled gc) and holds the CPUs' PM QoS latency at 0 while the process runs. Every step degrades to a warning: nothing here raises because the
 host refused a privilege. `restore` undoes what `setup_realtime` changed; `realtime(...)` is the
 same pair as a context manager.
 
@@ -26,6 +26,10 @@ MCL_CURRENT = 1
 MCL_FUTURE = 2
 PR_SET_TIMERSLACK = 29
 PR_GET_TIMERSLACK = 30
+# PM QoS: while a process keeps this open with a value written, no CPU enters an idle state
+# whose exit takes longer (cyclictest holds 0 the same way). On this project's VMs (cpuidle
+# haltpoll, 2026-12-19): cyclictest -i 200 wakes p50 22 / p99 36 µs with it, 39 / 462 µs without
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
 
 
 # A role's other Python threads (telemetry's sender) hand the GIL back after this long, not 5 ms.
@@ -61,12 +65,14 @@ def _step(steps: list[SetupStep], name: str, ok: bool, detail: str) -> None:
 
 
 def setup_realtime(priority: int | None = 80, cpu: int | None = None, lock_memory: bool = True,
-                   freeze_gc: bool = True) -> list[SetupStep]:
+                   freeze_gc: bool = True, cpu_latency_us: int | None = 0) -> list[SetupStep]:
     """Make the calling thread as real-time as the host allows. Never raises.
 
-    Returns exactly five steps, in this order, one per feature:
-    ``sched_fifo``, ``mlockall``, ``affinity``, ``timer_slack``, ``gc``. A feature not requested
-    (``priority=None``, ``lock_memory=False``, ``cpu=None``, ``freeze_gc=False``) gives a step with
+    Returns exactly six steps, in this order, one per feature:
+    ``sched_fifo``, ``mlockall``, ``affinity``, ``timer_slack``, ``gc``, ``cpu_latency`` (the PM
+    QoS CPU latency held, process-wide, until `restore`). A feature not requested
+    (``priority=None``, ``lock_memory=False``, ``cpu=None``, ``freeze_gc=False``,
+    ``cpu_latency_us=None``) gives a step with
     ``ok=True`` and a detail starting with "not requested". A refused step has ``ok=False``, its
     reason in ``detail``, and is also logged as a warning on the ``hil.realtime`` logger.
 
@@ -168,15 +174,40 @@ def setup_realtime(priority: int | None = 80, cpu: int | None = None, lock_memor
         except Exception as exc:
             _step(steps, "gc", False, f"gc freeze/disable failed ({type(exc).__name__}: {exc})")
 
+    # 6. PM QoS CPU latency
+    if cpu_latency_us is None:
+        _step(steps, "cpu_latency", True, "not requested (idle CPUs may sleep deeply)")
+    else:
+        try:
+            fd = os.open(CPU_DMA_LATENCY, os.O_WRONLY | os.O_CLOEXEC)
+            try:
+                os.write(fd, int(cpu_latency_us).to_bytes(4, "little", signed=True))
+            except BaseException:
+                os.close(fd)
+                raise
+            _saved["pm_qos"] = fd
+            _step(steps, "cpu_latency", True, f"{cpu_latency_us} µs held on {CPU_DMA_LATENCY} (idle CPUs poll)")
+        except Exception as exc:
+            _step(steps, "cpu_latency", False,
+                  f"{CPU_DMA_LATENCY} refused ({type(exc).__name__}: {exc}); idle CPUs may halt and each "
+                  "wake-up take tens of µs longer")
+
     return steps
 
 
 def restore() -> list[SetupStep]:
-    """Undo what the last `setup_realtime` changed (gc, scheduler, memory lock, affinity, slack).
+    """Undo what the last `setup_realtime` changed (gc, scheduler, memory lock, affinity, slack,
+    the PM QoS latency).
 
     Never raises; returns one step per thing it put back.
     """
     steps: list[SetupStep] = []
+    if "pm_qos" in _saved:
+        try:
+            os.close(_saved["pm_qos"])
+            _step(steps, "cpu_latency", True, f"{CPU_DMA_LATENCY} released")
+        except Exception as exc:
+            _step(steps, "cpu_latency", False, f"{type(exc).__name__}: {exc}")
     if "gc" in _saved:
         try:
             gc.unfreeze()
