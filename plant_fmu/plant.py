@@ -25,7 +25,8 @@ for the TPDO, which goes out at once, and only then does the FMU step on to that
 
 Realtime over hostbus, the plant waits for its frames in C (sync_answer.py, src/sync_answer.c),
 which answers the SYNC there and then, from the step ahead, before any Python runs, and holds
-back the cyclic RPDOs for Python to handle after the TPDOs are out (before the SYNC, as before).
+back the cyclic RPDOs for Python to handle after the TPDOs are out (before the SYNC, as before);
+with an FMI 2 FMU it then steps the FMU exactly to the SYNC and ahead to the next, as above.
 """
 from __future__ import annotations
 
@@ -513,7 +514,7 @@ class Plant:
         self._note_enabled(k)
         if self._realtime and not self.faults and self._grid_s is not None:
             if stepped is not None:
-                self._took_step_ahead(stepped, k, latch_us)
+                self._took_step_ahead(stepped, k)
             else:
                 self._step_ahead(k + 1)
         n = self.n
@@ -637,7 +638,7 @@ class Plant:
         self._spec = (due_us, fmu.read(), before, h_us)
         self._fmu_us = due_us
 
-    def _took_step_ahead(self, stepped, k: int, latch_us: int) -> None:
+    def _took_step_ahead(self, stepped, k: int) -> None:
         """The FMU as C stepped it after answering SYNC k (sync_answer.CStep): the step ahead,
         checked against the one this plant would have taken, from the same grid, with the same
         inputs; where C did not step ahead and this plant would, it does."""

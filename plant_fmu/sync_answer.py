@@ -8,8 +8,11 @@ cyclic RPDOs it may hold back. `wait` then blocks, polls and blocks again in C, 
 GIL, and returns the frames that came. A SYNC it may
 answer it answers there and then: the position carried on to the SYNC's receive time exactly as
 `Plant._extrapolated` does (the plant checks every answer against its own, `counts`
-``sync_answer_mismatch``). The rest of the SYNC's work (the RPDOs held for it, the FMU's exact
-step, the torque, the record) stays in Python, after the TPDOs are out.
+``sync_answer_mismatch``). Armed for it too (`arm_fmu`, FMI 2), it then steps the FMU through
+the FMU's own functions as `Plant.on_sync` would: exactly to the SYNC, then ahead to the next
+grid time with the torques of the RPDOs it held (`CStep`; checked by the plant,
+``fmu_step_mismatch``). The rest of the SYNC's work (the RPDOs held for it, the record, the
+telemetry) stays in Python, after the TPDOs are out.
 
 It does not answer, and leaves the SYNC to the Python path, when the plant has not stepped ahead
 (behind the grid, skipped ticks, faults injected), when a newer SYNC is queued behind it, when
