@@ -18,7 +18,7 @@ from hil.can.bus import open_bus
 from hil.config import BusConfig, RunConfig
 from hil.experiments.reference import run_reference
 from hil.record import CONTROLLER_DTYPE, PLANT_DTYPE
-from hil.rt.verdict import BUDGETS, judge, realtime_figures
+from hil.rt.verdict import BUDGETS, TimingAccumulator, judge, realtime_figures
 from plant_fmu.cia402 import MODE_CST, State
 from plant_fmu.fmu import GantryFMU
 from plant_fmu.plant import Plant
@@ -176,6 +176,22 @@ def test_the_verdict_judges_skips_bursts_and_overruns():
     assert not valid and any(r.startswith("overruns: 4000 of 20000") for r in reasons)
     valid, reasons = judge(realtime_figures(*_records(20_000), 2e-4), outcome="envelope", lost_samples=3)
     assert not valid and len(reasons) == 2
+    # the plant stalled: 10 held cycles in a row (2.2 ms from one fresh sample to the next) make
+    # the run invalid though the loop kept its period and held only 0.05 % of its cycles; 9 do not
+    for held, ok in ((range(7000, 7010), False), (range(7000, 7009), True)):
+        c, p = _records(20_000)
+        c["held"][held] = 1
+        fig = realtime_figures(c, p, 2e-4)
+        assert fig["longest_stall_s"] < 2.1e-4
+        valid, reasons = judge(fig)
+        assert valid is ok, reasons
+        assert ok or reasons == ["longest time without a fresh sample 2.20 ms (11 periods), budget 2.00 ms"]
+    # across the chunks the logger adds (a gap that spans two chunks is one gap)
+    acc = TimingAccumulator(2e-4)
+    c, p = _records(20_000)
+    c["held"][9995:10006] = 1
+    acc.add(c[:10_000], p[:10_000]).add(c[10_000:], p[10_000:])
+    assert acc.figures()["longest_without_sample_s"] == 12 * 2e-4
     assert set(BUDGETS) >= {"overrun_fraction", "skipped_fraction", "held_fraction", "longest_stall_s"}
 
 

@@ -13,6 +13,9 @@ ended as it should (no envelope stop, no fault), and the recording is complete. 
   late RPDOs (plant)  1 %       the drive kept the previous torque for a period
   longest stall       2 ms      10 periods at 0.2 ms: the drives ran on one command that long
                                 (or 2 periods, where that is longer: at 10 ms every gap is 10 ms)
+  longest without     2 ms      the same, from two fresh samples of the law: held cycles in a row
+  a fresh sample                (the plant or the bus stalled) leave the law as blind as a stall
+                                of its own loop (a 3.6 ms one gave 3.3x lockstep's settled εcM)
   grid drift          10 ppm    SYNC k is due at t0 + k Ts: any drift is a clock fault
   lost telemetry      0         the indexes would come from an incomplete recording
   ==================  ========  ==================================================================
@@ -86,6 +89,8 @@ class TimingAccumulator:
         self.sums = {"overruns": 0, "held": 0, "late_rpdo": 0}
         self.longest_stall_s = 0.0
         self._last_sync = None
+        self.longest_gap_periods = 0  # the most grid periods between two fresh samples
+        self._last_fresh_k = None
         self.wake = Hist(0.1, 100_000.0)          # µs
         self.sync_to_rpdo = Hist(0.1, 100_000.0)  # µs
         self.compute = Hist(0.1, 100_000.0)       # µs
@@ -111,6 +116,13 @@ class TimingAccumulator:
             self.sums["overruns"] += int(c["overrun"].sum())
             held = c["held"].astype(bool)
             self.sums["held"] += int(held.sum())
+            fresh_k = c["k"][~held].astype(np.int64)
+            if self._last_fresh_k is not None:
+                fresh_k = np.concatenate(([self._last_fresh_k], fresh_k))
+            if fresh_k.size > 1:
+                self.longest_gap_periods = max(self.longest_gap_periods, int(np.diff(fresh_k).max()))
+            if fresh_k.size:
+                self._last_fresh_k = int(fresh_k[-1])
             sync = c["sync_ns"].astype(np.int64)
             if self._last_sync is not None:
                 sync = np.concatenate(([self._last_sync], sync))
@@ -163,6 +175,7 @@ class TimingAccumulator:
         out["skipped_ticks"] = self.k_last - self.k_first + 1 - self.n
         out.update(self.sums)
         out["longest_stall_s"] = self.longest_stall_s
+        out["longest_without_sample_s"] = self.longest_gap_periods * self.period_s
         out["wake_p50_us"], out["wake_p99_us"] = self.wake.percentile(50), self.wake.percentile(99)
         out["wake_p999_us"], out["wake_max_us"] = self.wake.percentile(99.9), self.wake.max
         out["sync_to_rpdo_p50_us"] = self.sync_to_rpdo.percentile(50)
@@ -227,6 +240,10 @@ def judge(figures: dict, outcome: str = "completed", lost_samples: int = 0,
     stall_budget = max(b["longest_stall_s"], 2 * figures.get("period_s", 0.0))
     if stall > stall_budget:
         reasons.append(f"longest stall {stall * 1e3:.2f} ms, budget {stall_budget * 1e3:.2f} ms")
+    blind = figures.get("longest_without_sample_s", 0.0)
+    if blind > stall_budget + 1e-12:
+        reasons.append(f"longest time without a fresh sample {blind * 1e3:.2f} ms "
+                       f"({round(blind / figures['period_s'])} periods), budget {stall_budget * 1e3:.2f} ms")
     drift = figures.get("grid_drift_ppm")
     # over less than half a second the µs stamps cannot resolve 10 ppm
     if drift is not None and span * figures.get("period_s", 2e-4) >= 0.5 and abs(drift) > b["grid_drift_ppm"]:
