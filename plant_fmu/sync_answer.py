@@ -32,7 +32,6 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
-
 from typing import NamedTuple
 
 from can import CanProtocol

@@ -231,6 +231,22 @@ def test_over_hostbus_the_plant_answers_its_syncs_in_c_with_what_it_latched(tmp_
     assert abs(rows["vx"][-1]) > 0.05  # it moved: carried on 100 µs at that speed is 50 counts
 
 
+def test_with_an_fmi_3_fmu_c_answers_and_python_steps(tmp_path, caplog):
+    """C steps FMI 2 FMUs only: with an FMI 3 one the plant says so, and C answers the SYNCs while
+    the plant steps its FMU in Python."""
+    cfg = RunConfig(profile="fd", mode="realtime", duration=0.01, fmi_version=3, telemetry_hub=None,
+                    bus=BusConfig(interface="hostbus", channel=f"fmi3-{uuid.uuid4().hex[:8]}").to_dict()).validate()
+    plant = Plant(cfg, bus=open_bus(BusConfig(**cfg.bus)))
+    try:
+        with caplog.at_level("INFO", logger="hil.plant"):
+            plant.open()
+        assert plant._fmu.fmi_version == "3.0" and plant._fmu.c_hot_path() is None
+        assert plant._answer is not None and not plant._answer.steps_fmu
+        assert "stepped in Python (FMI 3.0" in caplog.text
+    finally:
+        plant.close()
+
+
 def test_without_a_c_compiler_the_plant_answers_in_python(monkeypatch, tmp_path, caplog):
     """No cc on PATH and no library in the cache: the plant says why and answers its SYNCs in
     Python, as on the other transports."""
