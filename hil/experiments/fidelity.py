@@ -28,6 +28,21 @@ TARGETS = {"rms_ratio": 1.5, "rms_share": 0.9, "max_ratio": 3.0, "overrun_fracti
            "wake_p99_ratio": 1.5}
 
 
+# the verdict's reasons (hil.rt.verdict) that a stall of 2 ms or more gives: of the loop, of its
+# samples, and the communication-loss stop (25 held cycles in a row) one of 5 ms ends in
+STALL_REASONS = ("longest stall ", "longest time without a fresh sample ")
+COMMUNICATION_LOSS = "no fresh TPDO for"
+
+
+def stalls_only(reasons: list[str]) -> bool:
+    """Whether a run is invalid by stalls alone: what it kept of its period (overruns, held
+    commands, skipped ticks, drift) was within budget, and a stall of its loop or of its samples
+    is all it failed on (the machine's, or a role's that the run cannot tell apart)."""
+    lost = any(COMMUNICATION_LOSS in r for r in reasons)
+    return bool(reasons) and all(r.startswith(STALL_REASONS) or COMMUNICATION_LOSS in r
+                                 or (lost and r == "the run ended with outcome 'fault'") for r in reasons)
+
+
 def _settled(idx: dict) -> tuple[float, float]:
     st = idx.get("settled", {})
     return float(st.get("ec_rms_um", float("nan"))), float(st.get("ec_max_um", float("nan")))
@@ -91,6 +106,7 @@ def summarise(r: dict) -> dict:
         "runs_within_rms_ratio": sum(1 for x in rows if x["rms_ratio"] <= TARGETS["rms_ratio"]),
         "runs_within_max_ratio": sum(1 for x in rows if x["max_ratio"] <= TARGETS["max_ratio"]),
         "invalid_runs": sum(1 for x in rows if not x["valid"]),
+        "invalid_by_stalls_only": sum(1 for x in rows if not x["valid"] and stalls_only(x["invalid_reasons"])),
         "median_overrun_fraction": float(np.median([x["overrun_fraction"] for x in rows])) if rows else None,
         "wake_p99_us": ours_p99, "cyclictest_p99_us": cyc_p99,
         "wake_p99_ratio": ours_p99 / cyc_p99 if ours_p99 is not None and cyc_p99 else None,
@@ -136,7 +152,8 @@ def format_fidelity(r: dict) -> str:
               f"{s['runs_within_rms_ratio']} of {s['runs']} | {ok[s['holds']['rms']]} |",
               f"| settled εcM ≤ {t['max_ratio']}× lockstep in all runs | {s['runs_within_max_ratio']} of {s['runs']} "
               f"| {ok[s['holds']['max']]} |",
-              f"| no run invalid | {s['invalid_runs']} invalid | {ok[s['holds']['no_invalid']]} |",
+              f"| no run invalid | {s['invalid_runs']} invalid ({s['invalid_by_stalls_only']} by stalls of 2 ms or more "
+              f"alone) | {ok[s['holds']['no_invalid']]} |",
               f"| overruns ≤ {100 * t['overrun_fraction']:.1f} % (median) | {_f(100 * (s['median_overrun_fraction'] or 0), '{:.3f}')} % "
               f"| {ok[s['holds']['overruns']]} |",
               f"| wake p99 ≤ {t['wake_p99_ratio']}× cyclictest's | ours {_f(s['wake_p99_us'], '{:.1f}')} µs, cyclictest "

@@ -1,0 +1,42 @@
+"""`hil bench --fidelity`'s summary of the runs (hil.experiments.fidelity.summarise): what must
+hold, and which invalid runs failed on stalls alone, from the verdict's reasons as the bench
+records them (reasons of 2026-12-19's runs)."""
+from hil.experiments.fidelity import format_fidelity, stalls_only, summarise
+
+STALL = "longest stall 5.20 ms, budget 2.00 ms"
+BLIND = "longest time without a fresh sample 5.80 ms (29 periods), budget 2.00 ms"
+OVERRUNS = "overruns: 161 of 15000 cycles (1.07 %), budget 1.00 %"
+FAULT = "the run ended with outcome 'fault'"
+LOSS = ("outcome fault at cycle 8750: no fresh TPDO for 26 cycles in a row (limit 25); quick stop sent to every "
+        "axis (the 8722 completed cycles and indexes.json are in /tmp/fid7/fidelity/run07)")
+ENVELOPE = "outcome envelope at cycle 177: safety envelope: contour error 1200.0 µm beyond the limit of 1000 µm"
+
+
+def _row(run, reasons, rms=1.0, mx=1.1, overrun_fraction=0.001):
+    return {"run": run, "bus": "hostbus", "settled_ec_rms_um": 0.93 * rms, "settled_ec_max_um": 2.25 * mx,
+            "rms_ratio": rms, "max_ratio": mx, "overruns": int(15000 * overrun_fraction),
+            "overrun_fraction": overrun_fraction, "skipped_ticks": 0, "held": 10, "late_rpdo": 0,
+            "longest_stall_ms": 0.5, "wake_p99_us": 10.0, "valid": not reasons, "invalid_reasons": reasons,
+            "plant_sync_to_tpdo_p50_us": 4.0, "tpdo_read_p50_us": 19.0}
+
+
+def test_stalls_alone_are_told_from_a_run_that_did_not_keep_its_period():
+    assert stalls_only([STALL, BLIND]) and stalls_only([BLIND]) and stalls_only([FAULT, LOSS])
+    assert not stalls_only([OVERRUNS, STALL])          # it did not keep its period either
+    assert not stalls_only([FAULT, ENVELOPE])          # a runaway is not a stall
+    assert not stalls_only([FAULT])                    # a fault of another kind
+    assert not stalls_only([])                         # a valid run
+
+
+def test_the_summary_counts_and_says_it():
+    rows = [_row(1, []), _row(2, [STALL, BLIND]), _row(3, [FAULT, LOSS]), _row(4, [OVERRUNS], overrun_fraction=0.0107),
+            _row(5, [], mx=3.5)]
+    r = summarise({"date": "2026-12-19 19:52", "case": {"duration": 3.0}, "period_s": 2e-4, "pipeline": False,
+                   "reference": {"settled_ec_rms_um": 0.93, "settled_ec_max_um": 2.25}, "runs": rows,
+                   "cyclictest": {"p99_us": 24.0}, "wake": {"p99_us": 13.0}})
+    s = r["summary"]
+    assert (s["invalid_runs"], s["invalid_by_stalls_only"]) == (3, 2)
+    assert s["holds"] == {"rms": True, "max": False, "no_invalid": False, "overruns": True, "wake_p99": True}
+    text = format_fidelity(r)
+    assert "| no run invalid | 3 invalid (2 by stalls of 2 ms or more alone) | NOT met |" in text
+    assert "| settled εcM ≤ 3.0× lockstep in all runs | 4 of 5 | NOT met |" in text
