@@ -169,6 +169,7 @@ class Plant:
         # the motor's true rated force -> the FMU's volts (as hil.drives.drive_to_fmu_volts)
         fc = params.get("force_constant", FMU_FORCE_CONSTANT)
         self._volts_per_code = [a.rated_force_N / 1000.0 / fc for a in axes]
+        self._experiment_set = cfg.experiment_set  # its disturbance, twice a cycle (on_sync, _arm_answer)
         self.fault_list = [Fault.from_dict(f) for f in cfg.faults]
         self.faults = PlantFaults(self.fault_list, cfg.period, on_event=self._event,
                                   axes=self.sim_drives.axes)
@@ -504,7 +505,7 @@ class Plant:
             self.detections.cleared("rpdo_missing")
         self._rpdo_seen.clear()
         tx, ty = self._applied_torque(0), self._applied_torque(1)
-        d_x, d_y = self.cfg.experiment_set.disturbance(k, period)
+        d_x, d_y = self._experiment_set.disturbance(k, period)
         if self.faults:
             tx, ty = self.faults.torque(k, 0, tx), self.faults.torque(k, 1, ty)
             d_x, d_y = self.faults.disturbance(k, d_x, d_y)
@@ -588,7 +589,7 @@ class Plant:
             # C steps the FMU only while every axis applies its torque (CST, Operation Enabled)
             if all(w & cia.SW_DRIVE_FOLLOWS_COMMAND for w in words):
                 limits = [node.torque_limits(local) for node, local in (self.axis_node[0], self.axis_node[1])]
-                answer.arm_fmu(k, self._grid_s, self.cfg.experiment_set.disturbance(k, self.cfg.period),
+                answer.arm_fmu(k, self._grid_s, self._experiment_set.disturbance(k, self.cfg.period),
                                *zip(*limits))
             else:
                 answer.disarm_fmu()
