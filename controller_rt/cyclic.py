@@ -44,6 +44,7 @@ from .envelope import Limits, violation
 
 log = logging.getLogger("hil.controller")
 
+COMMUNICATION_LOSS = "no fresh TPDO for"  # how the communication-loss stop's message begins
 COMPUTE_GUARD_NS = 60_000  # realtime: the TPDO wait ends this long before the next deadline
 # Lockstep: how long a cycle waits for its TPDOs before it counts as held (a frame lost to a
 # fault: the drives keep the last command). Virtual time is deterministic only while no TPDO that
@@ -304,7 +305,7 @@ class CyclicMaster:
             self.quick_stop()
             first = "" if self._in_step else " (the drives never answered in time for " \
                                               f"{self.limits.stale_cycles} cycles in a row)"
-            raise CyclicError(k, f"no fresh TPDO for {self._stale_run} cycles in a row{first} (limit "
+            raise CyclicError(k, f"{COMMUNICATION_LOSS} {self._stale_run} cycles in a row{first} (limit "
                                  f"{limit}); quick stop sent to every axis")
         cmd = self._last_cmd if self._in_step else (0, 0)
         self._send_rpdo(*cmd)  # the RPDO is cyclic: it goes out

@@ -1,13 +1,18 @@
 """`hil bench --fidelity`'s summary of the runs (hil.experiments.fidelity.summarise): what must
 hold, and which invalid runs failed on stalls alone, from the verdict's reasons as the bench
-records them (reasons of 2026-12-19's runs)."""
+records them (the verdict's own, and the communication-loss stop's message)."""
+from controller_rt.cyclic import COMMUNICATION_LOSS
 from hil.experiments.fidelity import format_fidelity, stalls_only, summarise
+from hil.rt.verdict import judge
 
-STALL = "longest stall 5.20 ms, budget 2.00 ms"
-BLIND = "longest time without a fresh sample 5.80 ms (29 periods), budget 2.00 ms"
-OVERRUNS = "overruns: 161 of 15000 cycles (1.07 %), budget 1.00 %"
-FAULT = "the run ended with outcome 'fault'"
-LOSS = ("outcome fault at cycle 8750: no fresh TPDO for 26 cycles in a row (limit 25); quick stop sent to every "
+# the reasons as the verdict gives them: a 5.2 ms stall of the loop (5.8 ms without a sample), a
+# loop that kept its period but whose plant stalled, overruns, a run that ended in a fault stop
+_FIG = {"cycles": 15000, "period_s": 2e-4, "skipped_ticks": 0}
+STALL, BLIND = judge(dict(_FIG, longest_stall_s=5.2e-3, longest_without_sample_s=5.8e-3))[1]
+(BLIND_ONLY,) = judge(dict(_FIG, longest_without_sample_s=3.6e-3))[1]
+(OVERRUNS,) = judge(dict(_FIG, overruns=161))[1]
+(FAULT,) = judge(_FIG, outcome="fault")[1]
+LOSS = (f"outcome fault at cycle 8750: {COMMUNICATION_LOSS} 26 cycles in a row (limit 25); quick stop sent to every "
         "axis (the 8722 completed cycles and indexes.json are in /tmp/fid7/fidelity/run07)")
 ENVELOPE = "outcome envelope at cycle 177: safety envelope: contour error 1200.0 µm beyond the limit of 1000 µm"
 
@@ -21,7 +26,8 @@ def _row(run, reasons, rms=1.0, mx=1.1, overrun_fraction=0.001):
 
 
 def test_stalls_alone_are_told_from_a_run_that_did_not_keep_its_period():
-    assert stalls_only([STALL, BLIND]) and stalls_only([BLIND]) and stalls_only([FAULT, LOSS])
+    assert STALL.startswith("longest stall 5.20 ms") and BLIND.startswith("longest time without a fresh sample 5.80")
+    assert stalls_only([STALL, BLIND]) and stalls_only([BLIND_ONLY]) and stalls_only([FAULT, LOSS])
     assert not stalls_only([OVERRUNS, STALL])          # it did not keep its period either
     assert not stalls_only([FAULT, ENVELOPE])          # a runaway is not a stall
     assert not stalls_only([FAULT])                    # a fault of another kind

@@ -13,12 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
+from controller_rt.cyclic import COMMUNICATION_LOSS
 from hil.config import PAPER_PERIOD_S, BusConfig, RunConfig
 from hil.errors import RecordingError, RunError
 from hil.experiments import run as hilrun
 from hil.experiments.reference import run_reference, write_run
 from hil.record import load_record
 from hil.rt.timing import CyclictestMissing, run_cyclictest, wake_percentiles
+from hil.rt.verdict import ENDED, NO_SAMPLE, STALL
 
 CASE = {"controller": "dcarc", "contour": "circle", "set": 1, "duration": 3.0}
 # What must hold (the realtime issue): settled eps_c rms within 1.5x of lockstep in 9 of 10 runs,
@@ -30,8 +32,7 @@ TARGETS = {"rms_ratio": 1.5, "rms_share": 0.9, "max_ratio": 3.0, "overrun_fracti
 
 # the verdict's reasons (hil.rt.verdict) that a stall of 2 ms or more gives: of the loop, of its
 # samples, and the communication-loss stop (25 held cycles in a row) one of 5 ms ends in
-STALL_REASONS = ("longest stall ", "longest time without a fresh sample ")
-COMMUNICATION_LOSS = "no fresh TPDO for"
+STALL_REASONS = (f"{STALL} ", f"{NO_SAMPLE} ")
 
 
 def stalls_only(reasons: list[str]) -> bool:
@@ -40,7 +41,7 @@ def stalls_only(reasons: list[str]) -> bool:
     is all it failed on (the machine's, or a role's that the run cannot tell apart)."""
     lost = any(COMMUNICATION_LOSS in r for r in reasons)
     return bool(reasons) and all(r.startswith(STALL_REASONS) or COMMUNICATION_LOSS in r
-                                 or (lost and r == "the run ended with outcome 'fault'") for r in reasons)
+                                 or (lost and r == f"{ENDED} 'fault'") for r in reasons)
 
 
 def _settled(idx: dict) -> tuple[float, float]:

@@ -27,6 +27,12 @@ from __future__ import annotations
 
 import numpy as np
 
+# how the reasons of a stall, and of a run that did not complete, begin (hil.experiments.fidelity
+# tells the runs invalid by stalls alone by them)
+STALL = "longest stall"
+NO_SAMPLE = "longest time without a fresh sample"
+ENDED = "the run ended with outcome"
+
 BUDGETS = {
     "overrun_fraction": 0.01,
     "skipped_fraction": 0.005,
@@ -223,7 +229,7 @@ def judge(figures: dict, outcome: str = "completed", lost_samples: int = 0,
     b = dict(BUDGETS, **(budgets or {}))
     reasons = []
     if outcome != "completed":
-        reasons.append(f"the run ended with outcome {outcome!r}")
+        reasons.append(f"{ENDED} {outcome!r}")
     n = figures.get("cycles", 0)
     if not n:
         return False, reasons + ["no cycle was recorded"]
@@ -239,10 +245,10 @@ def judge(figures: dict, outcome: str = "completed", lost_samples: int = 0,
     stall = figures.get("longest_stall_s", 0.0)
     stall_budget = max(b["longest_stall_s"], 2 * figures.get("period_s", 0.0))
     if stall > stall_budget:
-        reasons.append(f"longest stall {stall * 1e3:.2f} ms, budget {stall_budget * 1e3:.2f} ms")
+        reasons.append(f"{STALL} {stall * 1e3:.2f} ms, budget {stall_budget * 1e3:.2f} ms")
     blind = figures.get("longest_without_sample_s", 0.0)
     if blind > stall_budget + 1e-12:
-        reasons.append(f"longest time without a fresh sample {blind * 1e3:.2f} ms "
+        reasons.append(f"{NO_SAMPLE} {blind * 1e3:.2f} ms "
                        f"({round(blind / figures['period_s'])} periods), budget {stall_budget * 1e3:.2f} ms")
     drift = figures.get("grid_drift_ppm")
     # over less than half a second the µs stamps cannot resolve 10 ppm
