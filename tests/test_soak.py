@@ -32,11 +32,14 @@ def test_a_minute_of_realtime_keeps_every_role_s_memory_flat(tmp_path):
     # the slopes are those of the samples before the stop, so a stop after 30 of the 60 s (15 s of
     # slope) still counts; a stop before that is run once more. The envelope stays: a gantry run
     # away on held commands is not a state whose memory this test is about.
-    r = soak(tmp_path / "soak", minutes=1.0, every_s=2.0, after_s=15.0, port=17731, period=5e-4)
+    def minute(out):
+        return soak(out, minutes=1.0, every_s=2.0, after_s=15.0, port=17731, period=5e-4)
+
+    r = minute(tmp_path / "soak")
     if _stopped_early(r):
         print(f"the envelope stopped the run early ({r['error']}; longest stall "
               f"{(r['timing'] or {}).get('longest_stall_s')} s): once more")
-        r = soak(tmp_path / "soak-again", minutes=1.0, every_s=2.0, after_s=15.0, port=17731, period=5e-4)
+        r = minute(tmp_path / "soak-again")
     err = r["error"]
     assert err is None or (err.startswith("outcome envelope") and not _stopped_early(r)), err
     assert set(r["growth_mb_per_min"]) >= {"controller", "plant", "logger"}
