@@ -46,3 +46,24 @@ def test_the_summary_counts_and_says_it():
     text = format_fidelity(r)
     assert "| no run invalid | 3 invalid (2 by stalls of 2 ms or more alone) | NOT met |" in text
     assert "| settled εcM ≤ 3.0× lockstep in all runs | 4 of 5 | NOT met |" in text
+    assert "| (the valid runs: settled εc,rms ≤ 1.5× and εcM ≤ 3.0× lockstep) | 1 of 2 | |" in text
+
+
+def _machine(stalls, max_us):
+    return {"seconds": 3.0, "cpus": [1, 0], "stall_ms": 2.0, "late_us_at_least": 1800, "stalls": stalls,
+            "max_us": max_us, "thread_max_us": [max_us, 100.0]}
+
+
+def test_the_machine_alone_is_measured_beside_the_runs():
+    # cyclictest alone after each run: a 4.7 ms stall after run 2, none after 1, cyclictest failed after 3
+    rows = [dict(_row(1, []), machine=_machine(0, 420.0)), dict(_row(2, [STALL, BLIND]), machine=_machine(2, 4747.0)),
+            dict(_row(3, []), machine={"error": "cyclictest failed (exit 1)", "seconds": 3.0})]
+    r = summarise({"date": "2026-12-19 21:40", "case": {"duration": 3.0}, "period_s": 2e-4, "pipeline": False,
+                   "reference": {"settled_ec_rms_um": 0.93, "settled_ec_max_um": 2.25}, "runs": rows,
+                   "cyclictest": {"p99_us": 24.0}, "wake": {"p99_us": 13.0}})
+    s = r["summary"]
+    assert (s["machine_windows"], s["machine_windows_with_stall"]) == (2, 1)
+    text = format_fidelity(r)
+    assert ("| no run invalid | 1 invalid (1 by stalls of 2 ms or more alone); cyclictest alone on CPUs 1 and 0, "
+            "3 s after each run, had a gap of 2 ms or more in 1 of 2 windows | NOT met |") in text
+    assert "| 2, 4.75 |" in text and "| 0, 0.42 |" in text and "| cyclictest failed (exit 1) |" in text

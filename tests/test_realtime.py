@@ -352,6 +352,15 @@ def test_parse_cyclictest_two_threads():
     assert r["threads"] == 2 and r["count"] == 6 and r["p50_us"] == 0.0 and r["max_us"] == 1.0
 
 
+def test_parse_cyclictest_counts_the_wake_ups_late_by_a_stall():
+    r = timing.parse_cyclictest_histogram(CYCLICTEST_SAMPLE, at_least_us=28)
+    assert r["at_least"] == 4 + 2 + 2          # buckets 28 and 30, and the two overflows (45, 60 µs)
+    assert timing.parse_cyclictest_histogram(CYCLICTEST_SAMPLE, at_least_us=31)["at_least"] == 2
+    assert r["thread_max_us"] == [60.0]
+    with pytest.raises(TimingError, match="ends at 40"):    # the overflows may lie below 1000 µs
+        timing.parse_cyclictest_histogram(CYCLICTEST_SAMPLE, at_least_us=1000)
+
+
 def test_parse_cyclictest_rejects_garbage():
     with pytest.raises(TimingError):
         timing.parse_cyclictest_histogram("# nothing here\n")

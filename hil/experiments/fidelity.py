@@ -3,7 +3,9 @@
 N realtime runs of one case beside the lockstep reference of the same delay model (one period
 of transport delay in-period, two when pipelined), on this machine, in one invocation, with
 cyclictest's wake-up latency measured in the same invocation. A realtime figure counts only
-beside that reference, with the run's timing verdict (hil.rt.verdict).
+beside that reference, with the run's timing verdict (hil.rt.verdict). After each run cyclictest
+runs alone on the roles' CPUs for as long as a run: whether the machine itself, with no bench on
+it, stalls a loop as long as the verdict's budget (is it the quiet machine the criteria ask for).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ from hil.experiments import run as hilrun
 from hil.experiments.reference import run_reference, write_run
 from hil.record import load_record
 from hil.rt.timing import CyclictestMissing, run_cyclictest, wake_percentiles
-from hil.rt.verdict import ENDED, NO_SAMPLE, STALL
+from hil.rt.verdict import BUDGETS, ENDED, NO_SAMPLE, STALL
 
 CASE = {"controller": "dcarc", "contour": "circle", "set": 1, "duration": 3.0}
 # What must hold (the realtime issue): settled eps_c rms within 1.5x of lockstep in 9 of 10 runs,
@@ -42,6 +44,22 @@ def stalls_only(reasons: list[str]) -> bool:
     lost = any(COMMUNICATION_LOSS in r for r in reasons)
     return bool(reasons) and all(r.startswith(STALL_REASONS) or COMMUNICATION_LOSS in r
                                  or (lost and r == f"{ENDED} 'fault'") for r in reasons)
+
+
+def machine_alone(period: float, seconds: float, cpus: tuple[int, ...] = (1, 0)) -> dict:
+    """cyclictest alone on the roles' CPUs for as long as a run: the stalls the machine itself
+    gives a loop at this period, beside the runs. A stall is a wake-up late by the stall budget
+    less a period or more (a gap of the budget between two wake-ups, as the verdict measures)."""
+    stall_s = max(BUDGETS["longest_stall_s"], 2 * period)
+    at_least = int(round((stall_s - period) * 1e6))
+    try:
+        cyc = run_cyclictest(period_us=int(round(period * 1e6)), loops=int(round(seconds / period)), priority=80,
+                             histmax_us=max(20000, at_least), at_least_us=at_least,
+                             extra_args=("-t", str(len(cpus)), "-a", ",".join(map(str, cpus))))
+    except (CyclictestMissing, Exception) as exc:  # noqa: BLE001 - reported in the table
+        return {"error": str(exc).splitlines()[0], "seconds": seconds}
+    return {"seconds": seconds, "cpus": list(cpus), "stall_ms": stall_s * 1e3, "late_us_at_least": at_least,
+            "stalls": cyc["at_least"], "max_us": cyc["max_us"], "thread_max_us": cyc["thread_max_us"]}
 
 
 def _settled(idx: dict) -> tuple[float, float]:
@@ -87,6 +105,8 @@ def fidelity(out: Path, runs: int = 10, bus: BusConfig | None = None, pipeline: 
             wakes.append(np.array(load_record(run_dir / "controller.rec")["wake_ns"]))
         except RecordingError:
             pass
+        say(f"fidelity: cyclictest alone on CPUs 1 and 0 for {CASE['duration']:g} s after run {i + 1} ...")
+        rows[-1]["machine"] = machine_alone(period, CASE["duration"], (cfg.controller_cpu, cfg.plant_cpu))
     say("fidelity: cyclictest, same invocation ...")
     try:
         cyc = run_cyclictest(period_us=int(round(period * 1e6)), loops=int(CASE["duration"] / period), priority=80)
@@ -107,7 +127,11 @@ def summarise(r: dict) -> dict:
         "runs_within_rms_ratio": sum(1 for x in rows if x["rms_ratio"] <= TARGETS["rms_ratio"]),
         "runs_within_max_ratio": sum(1 for x in rows if x["max_ratio"] <= TARGETS["max_ratio"]),
         "invalid_runs": sum(1 for x in rows if not x["valid"]),
+        "valid_runs_within_both": sum(1 for x in rows if x["valid"] and x["rms_ratio"] <= TARGETS["rms_ratio"]
+                                      and x["max_ratio"] <= TARGETS["max_ratio"]),
         "invalid_by_stalls_only": sum(1 for x in rows if not x["valid"] and stalls_only(x["invalid_reasons"])),
+        "machine_windows": sum(1 for x in rows if "stalls" in x.get("machine", {})),
+        "machine_windows_with_stall": sum(1 for x in rows if x.get("machine", {}).get("stalls", 0) > 0),
         "median_overrun_fraction": float(np.median([x["overrun_fraction"] for x in rows])) if rows else None,
         "wake_p99_us": ours_p99, "cyclictest_p99_us": cyc_p99,
         "wake_p99_ratio": ours_p99 / cyc_p99 if ours_p99 is not None and cyc_p99 else None,
@@ -128,6 +152,21 @@ def _f(v, fmt="{:.2f}") -> str:
     return "–" if v is None or (isinstance(v, float) and np.isnan(v)) else fmt.format(v)
 
 
+def _machine_cell(m: dict) -> str:
+    if "stalls" not in m:
+        return m.get("error", "–")
+    return f"{m['stalls']}, {m['max_us'] / 1e3:.2f}"
+
+
+def _machine_words(r: dict) -> str:
+    s, ms = r["summary"], [x["machine"] for x in r["runs"] if "stalls" in x.get("machine", {})]
+    if not ms:
+        return ""
+    m = ms[0]
+    return (f"; cyclictest alone on CPUs {' and '.join(map(str, m['cpus']))}, {m['seconds']:g} s after each run, "
+            f"had a gap of {m['stall_ms']:g} ms or more in {s['machine_windows_with_stall']} of {s['machine_windows']} windows")
+
+
 def format_fidelity(r: dict) -> str:
     ref = r["reference"]
     mode = "pipelined (two periods of delay)" if r["pipeline"] else "in-period (one period of delay)"
@@ -136,14 +175,15 @@ def format_fidelity(r: dict) -> str:
              f"εcM {ref['settled_ec_max_um']:.2f} µm.", "",
              "| run | bus | verdict | settled εc,rms [µm] | ÷ lockstep | settled εcM [µm] | ÷ lockstep | overruns "
              "| skipped | held | late RPDO | longest stall [ms] | wake p99 [µs] | plant SYNC→TPDO p50 [µs] "
-             "| SYNC→TPDO read p50 [µs] |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| SYNC→TPDO read p50 [µs] | machine alone after: stalls, max [ms] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for x in r["runs"]:
         verdict = "valid" if x["valid"] else "INVALID: " + "; ".join(x["invalid_reasons"])
         lines.append(f"| {x['run']} | {x['bus']} | {verdict} | {_f(x['settled_ec_rms_um'])} | {_f(x['rms_ratio'])} "
                      f"| {_f(x['settled_ec_max_um'])} | {_f(x['max_ratio'])} | {x['overruns']} | {x['skipped_ticks']} "
                      f"| {x['held']} | {x['late_rpdo']} | {_f(x['longest_stall_ms'])} | {_f(x['wake_p99_us'], '{:.1f}')} "
-                     f"| {_f(x.get('plant_sync_to_tpdo_p50_us'), '{:.1f}')} | {_f(x.get('tpdo_read_p50_us'), '{:.1f}')} |")
+                     f"| {_f(x.get('plant_sync_to_tpdo_p50_us'), '{:.1f}')} | {_f(x.get('tpdo_read_p50_us'), '{:.1f}')} "
+                     f"| {_machine_cell(x.get('machine', {}))} |")
     s = r["summary"]
     t = s["targets"]
     ok = {True: "holds", False: "NOT met"}
@@ -154,7 +194,9 @@ def format_fidelity(r: dict) -> str:
               f"| settled εcM ≤ {t['max_ratio']}× lockstep in all runs | {s['runs_within_max_ratio']} of {s['runs']} "
               f"| {ok[s['holds']['max']]} |",
               f"| no run invalid | {s['invalid_runs']} invalid ({s['invalid_by_stalls_only']} by stalls of 2 ms or more "
-              f"alone) | {ok[s['holds']['no_invalid']]} |",
+              f"alone){_machine_words(r)} | {ok[s['holds']['no_invalid']]} |",
+              f"| (the valid runs: settled εc,rms ≤ {t['rms_ratio']}× and εcM ≤ {t['max_ratio']}× lockstep) | "
+              f"{s['valid_runs_within_both']} of {s['runs'] - s['invalid_runs']} | |",
               f"| overruns ≤ {100 * t['overrun_fraction']:.1f} % (median) | {_f(100 * (s['median_overrun_fraction'] or 0), '{:.3f}')} % "
               f"| {ok[s['holds']['overruns']]} |",
               f"| wake p99 ≤ {t['wake_p99_ratio']}× cyclictest's | ours {_f(s['wake_p99_us'], '{:.1f}')} µs, cyclictest "

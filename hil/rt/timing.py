@@ -163,14 +163,16 @@ def wake_percentiles(wake_ns, histmax_us: int | None = None) -> dict:
 _COMMENT_NUM = re.compile(r"^#\s*([A-Za-z ]+?):\s*(.*)$")
 
 
-def parse_cyclictest_histogram(text: str) -> dict:
+def parse_cyclictest_histogram(text: str, at_least_us: int | None = None) -> dict:
     """Parse ``cyclictest -h HISTMAX -q`` output (stdout or a ``--histfile``).
 
     Histogram lines are ``BUCKET COUNT [COUNT ...]`` (one count column per thread; with ``-H``
     a trailing summary column that is ignored). Columns of several threads are added together.
     The summary lines ``# Min/Avg/Max Latencies:`` and ``# Histogram Overflows:`` give the exact
     min, mean and max (per thread: max of the maxima, min of the minima, count-weighted mean) and
-    the samples beyond HISTMAX. Returns the dict of `histogram_percentiles` plus ``threads``.
+    the samples beyond HISTMAX. Returns the dict of `histogram_percentiles` plus ``threads`` and
+    ``thread_max_us`` (each thread's maximum), and with ``at_least_us`` (at most HISTMAX) also
+    ``at_least``: the samples of that lateness or more, the overflows included.
     """
     buckets: dict[int, int] = {}
     meta: dict[str, list[int]] = {}
@@ -219,6 +221,13 @@ def parse_cyclictest_histogram(text: str) -> dict:
     if max_us is not None:
         out["censored"] = [k for k in out["censored"] if k != "max_us"]
     out["threads"] = nthreads
+    out["thread_max_us"] = [float(m) for m in max_l]
+    if at_least_us is not None:
+        if at_least_us > n and overflows:
+            raise TimingError(f"cannot count latencies of {at_least_us} µs or more from a histogram "
+                              f"that ends at {n} µs (-h {n})")
+        out["at_least_us"] = int(at_least_us)
+        out["at_least"] = int(counts[int(at_least_us):].sum()) + int(overflows)
     return out
 
 
@@ -228,7 +237,7 @@ class CyclictestMissing(TimingError):
 
 def run_cyclictest(period_us: int = 200, loops: int = 25000, priority: int = 80,
                    timeout_s: float | None = None, histmax_us: int = 20000,
-                   extra_args: tuple[str, ...] = ()) -> dict:
+                   extra_args: tuple[str, ...] = (), at_least_us: int | None = None) -> dict:
     """Run ``cyclictest -m -p PRIO -i PERIOD -l LOOPS -h HISTMAX -q`` and parse its histogram.
 
     One measurement thread, CLOCK_MONOTONIC, absolute clock_nanosleep deadlines: the kernel's
@@ -252,7 +261,7 @@ def run_cyclictest(period_us: int = 200, loops: int = 25000, priority: int = 80,
     if proc.returncode != 0:
         raise TimingError(f"cyclictest failed (exit {proc.returncode}): "
                            f"{(proc.stderr or proc.stdout).strip()[-500:]}")
-    out = parse_cyclictest_histogram(proc.stdout)
+    out = parse_cyclictest_histogram(proc.stdout, at_least_us=at_least_us)
     out["command"] = " ".join(cmd)
     return out
 
