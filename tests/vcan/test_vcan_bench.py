@@ -162,12 +162,14 @@ def test_kernel_receive_timestamps_give_the_plant_side_sync_period(tmp_path):
     # 10 ms: a cycle's round trip under software emulation is 1-3 ms, so the loop keeps its period.
     # The paper's gains are for 0.2 ms (at 10 ms the envelope stops the run at cycle 4), so PID
     # runs with the gains `hil tune --controller pid --period 0.01` designed; the envelope is wide
-    # (a 10 ms loop lags the contour by millimetres) and the communication-loss limit long: the
-    # emulated guest stalls for hundreds of ms on a busy host (2026-12-16: 26 cycles in a row
-    # without a fresh TPDO), and this test is about timestamps, not about the loop.
+    # (a 10 ms loop lags the contour by millimetres) and out of reach, the communication-loss limit
+    # long: the emulated guest stalls for hundreds of ms on a busy host (2026-12-16: 26 cycles in a
+    # row without a fresh TPDO; 2026-12-19: a speed of 2.4 m/s at cycle 77 after one, which the
+    # speed limit stopped), and this test is about timestamps, not about the loop.
     drives = tmp_path / "drives.toml"
     drives.write_text('version = 1\npreset = "bench"\n[envelope]\nstale_cycles = 1000\n'
-                      'following_error_m = 0.5\ncontour_error_m = 0.5\n')
+                      'following_error_m = 1e3\ncontour_error_m = 1e3\nspeed_mps = 1e6\n'
+                      'x_range_m = [-1e6, 1e6]\ny_range_m = [-1e6, 1e6]\n')
     rc = run_over_vcan(out, extra=["--mode", "realtime", "--period", "0.01", "--drives", str(drives),
                                    "--controller", "pid", "--gains", str(DATA / "gains-pid-10ms.toml")],
                        duration=2.0)
