@@ -22,7 +22,7 @@ from hil.experiments import run as hilrun
 from hil.experiments.reference import run_reference, write_run
 from hil.record import load_record
 from hil.rt.timing import CyclictestMissing, run_cyclictest, wake_percentiles
-from hil.rt.verdict import BUDGETS, ENDED, NO_SAMPLE, STALL
+from hil.rt.verdict import ENDED, NO_SAMPLE, STALL, stall_budget_s
 
 CASE = {"controller": "dcarc", "contour": "circle", "set": 1, "duration": 3.0}
 # What must hold (the realtime issue): settled eps_c rms within 1.5x of lockstep in 9 of 10 runs,
@@ -50,7 +50,7 @@ def machine_alone(period: float, seconds: float, cpus: tuple[int, ...] = (1, 0))
     """cyclictest alone on the roles' CPUs for as long as a run: the stalls the machine itself
     gives a loop at this period, beside the runs. A stall is a wake-up late by the stall budget
     less a period or more (a gap of the budget between two wake-ups, as the verdict measures)."""
-    stall_s = max(BUDGETS["longest_stall_s"], 2 * period)
+    stall_s = stall_budget_s(period)
     at_least = int(round((stall_s - period) * 1e6))
     try:
         cyc = run_cyclictest(period_us=int(round(period * 1e6)), loops=int(round(seconds / period)), priority=80,
@@ -105,8 +105,9 @@ def fidelity(out: Path, runs: int = 10, bus: BusConfig | None = None, pipeline: 
             wakes.append(np.array(load_record(run_dir / "controller.rec")["wake_ns"]))
         except RecordingError:
             pass
-        say(f"fidelity: cyclictest alone on CPUs 1 and 0 for {CASE['duration']:g} s after run {i + 1} ...")
-        rows[-1]["machine"] = machine_alone(period, CASE["duration"], (cfg.controller_cpu, cfg.plant_cpu))
+        cpus = (cfg.controller_cpu, cfg.plant_cpu)
+        say(f"fidelity: cyclictest alone on CPUs {cpus[0]} and {cpus[1]} for {CASE['duration']:g} s after run {i + 1} ...")
+        rows[-1]["machine"] = machine_alone(period, CASE["duration"], cpus)
     say("fidelity: cyclictest, same invocation ...")
     try:
         cyc = run_cyclictest(period_us=int(round(period * 1e6)), loops=int(CASE["duration"] / period), priority=80)
@@ -175,7 +176,8 @@ def format_fidelity(r: dict) -> str:
              f"εcM {ref['settled_ec_max_um']:.2f} µm.", "",
              "| run | bus | verdict | settled εc,rms [µm] | ÷ lockstep | settled εcM [µm] | ÷ lockstep | overruns "
              "| skipped | held | late RPDO | longest stall [ms] | wake p99 [µs] | plant SYNC→TPDO p50 [µs] "
-             "| SYNC→TPDO read p50 [µs] | machine alone after: stalls, max [ms] |",
+             f"| SYNC→TPDO read p50 [µs] | machine alone after: gaps ≥ {stall_budget_s(r['period_s']) * 1e3:g} ms, "
+             "max [ms] |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for x in r["runs"]:
         verdict = "valid" if x["valid"] else "INVALID: " + "; ".join(x["invalid_reasons"])

@@ -223,6 +223,11 @@ def realtime_figures(controller: np.ndarray, plant: np.ndarray, period_s: float)
     return TimingAccumulator(period_s).add(controller, plant).figures()
 
 
+def stall_budget_s(period_s: float, budgets: dict | None = None) -> float:
+    """The longest stall a run may have: 2 ms, or 2 periods where that is longer."""
+    return max((budgets or BUDGETS)["longest_stall_s"], 2 * period_s)
+
+
 def judge(figures: dict, outcome: str = "completed", lost_samples: int = 0,
           budgets: dict | None = None) -> tuple[bool, list[str]]:
     """(valid, reasons): each reason names the figure, its value and its budget."""
@@ -243,7 +248,7 @@ def judge(figures: dict, outcome: str = "completed", lost_samples: int = 0,
             reasons.append(f"{what}: {figures[key]} of {span} cycles ({100 * frac:.2f} %), "
                            f"budget {100 * b[budget_key]:.2f} %")
     stall = figures.get("longest_stall_s", 0.0)
-    stall_budget = max(b["longest_stall_s"], 2 * figures.get("period_s", 0.0))
+    stall_budget = stall_budget_s(figures.get("period_s", 0.0), b)
     if stall > stall_budget:
         reasons.append(f"{STALL} {stall * 1e3:.2f} ms, budget {stall_budget * 1e3:.2f} ms")
     blind = figures.get("longest_without_sample_s", 0.0)
