@@ -2,6 +2,7 @@
 import json
 import os
 import signal
+import threading
 import subprocess
 import sys
 import time
@@ -128,7 +129,9 @@ def test_rows_are_built_by_name_in_the_dtype_order():
 def test_a_ctrl_c_just_after_a_chunk_is_written_keeps_the_record_and_the_indexes_equal(tmp_path, monkeypatch):
     """Ctrl-C right after the third chunk of cycles reached cycles.rec, before it was counted for
     the indexes (what made the record 500 rows longer than indexes.json once in CI): the interrupt
-    waits until the chunk is counted too."""
+    waits until the chunk is counted too. With another thread alive, as in a process that has
+    loaded zenoh or dask: a SIGINT the main thread blocks goes to that thread, whose C handler
+    trips the main thread's Python one at once (CI, 2026-12-19: 1500 rows, 1000 counted)."""
     real = RecordWriter.extend
     written = []
 
@@ -137,9 +140,17 @@ def test_a_ctrl_c_just_after_a_chunk_is_written_keeps_the_record_and_the_indexes
         written.append(rows.size)
         if len(written) == 3:
             os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # time for the other thread to take it (a race in CI, decided here)
 
     monkeypatch.setattr(RecordWriter, "extend", extend)
-    with pytest.raises(Interrupted) as info:
-        stream_reference(tmp_path, RunConfig(duration=10.0).validate())
+    done = threading.Event()
+    other = threading.Thread(target=done.wait, daemon=True)
+    other.start()
+    try:
+        with pytest.raises(Interrupted) as info:
+            stream_reference(tmp_path, RunConfig(duration=10.0).validate())
+    finally:
+        done.set()
+        other.join(5)
     indexes = json.loads((tmp_path / "indexes.json").read_text())
     assert load_cycles(tmp_path / "cycles.rec").size == info.value.cycles == indexes["cycles"] == sum(written)

@@ -124,15 +124,24 @@ def stream_reference(out: Path, cfg: RunConfig, progress: Callable[[int], None] 
 @contextlib.contextmanager
 def _ctrl_c_deferred():
     """SIGINT held back (it comes, as KeyboardInterrupt, right after the block): a Ctrl-C between
-    writing a chunk and counting it made cycles.rec 500 rows longer than indexes.json said."""
-    main = threading.current_thread() is threading.main_thread()
-    if main:
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    writing a chunk and counting it made cycles.rec 500 rows longer than indexes.json said.
+    Held by a Python handler that notes it, not by the thread's signal mask: a signal the main
+    thread blocks goes to another thread of the process, whose C handler trips the main
+    thread's Python handler at once."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    came = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: came.append(signum))
     try:
         yield
     finally:
-        if main:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.signal(signal.SIGINT, previous)
+    if came and previous is not signal.SIG_IGN:
+        if callable(previous):
+            previous(signal.SIGINT, None)
+        else:
+            raise KeyboardInterrupt
 
 
 def _write_indexes(out: Path, indexes: dict) -> dict:
