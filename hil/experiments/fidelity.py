@@ -21,7 +21,7 @@ from hil.errors import RecordingError, RunError
 from hil.experiments import run as hilrun
 from hil.experiments.reference import run_reference, write_run
 from hil.record import load_record
-from hil.rt.timing import CyclictestMissing, run_cyclictest, wake_percentiles
+from hil.rt.timing import run_cyclictest, wake_percentiles
 from hil.rt.verdict import ENDED, NO_SAMPLE, STALL, stall_budget_s
 
 CASE = {"controller": "dcarc", "contour": "circle", "set": 1, "duration": 3.0}
@@ -46,18 +46,25 @@ def stalls_only(reasons: list[str]) -> bool:
                                  or (lost and r == f"{ENDED} 'fault'") for r in reasons)
 
 
+def _cyclictest(**kwargs) -> dict:
+    """`run_cyclictest`, or ``{"error": why}`` where it is missing or fails (the table says it)."""
+    try:
+        return run_cyclictest(**kwargs)
+    except Exception as exc:  # noqa: BLE001 - reported in the table
+        return {"error": str(exc)}
+
+
 def machine_alone(period: float, seconds: float, cpus: tuple[int, ...] = (1, 0)) -> dict:
     """cyclictest alone on the roles' CPUs for as long as a run: the stalls the machine itself
     gives a loop at this period, beside the runs. A stall is a wake-up late by the stall budget
     less a period or more (a gap of the budget between two wake-ups, as the verdict measures)."""
     stall_s = stall_budget_s(period)
     at_least = int(round((stall_s - period) * 1e6))
-    try:
-        cyc = run_cyclictest(period_us=int(round(period * 1e6)), loops=int(round(seconds / period)), priority=80,
-                             histmax_us=max(20000, at_least), at_least_us=at_least,
-                             extra_args=("-t", str(len(cpus)), "-a", ",".join(map(str, cpus))))
-    except (CyclictestMissing, Exception) as exc:  # noqa: BLE001 - reported in the table
-        return {"error": str(exc).splitlines()[0], "seconds": seconds}
+    cyc = _cyclictest(period_us=int(round(period * 1e6)), loops=int(round(seconds / period)), priority=80,
+                      histmax_us=max(20000, at_least), at_least_us=at_least,
+                      extra_args=("-t", str(len(cpus)), "-a", ",".join(map(str, cpus))))
+    if "error" in cyc:
+        return {"error": cyc["error"].splitlines()[0], "seconds": seconds}
     return {"seconds": seconds, "cpus": list(cpus), "stall_ms": stall_s * 1e3, "late_us_at_least": at_least,
             "stalls": cyc["at_least"], "max_us": cyc["max_us"], "thread_max_us": cyc["thread_max_us"]}
 
@@ -109,10 +116,7 @@ def fidelity(out: Path, runs: int = 10, bus: BusConfig | None = None, pipeline: 
         say(f"fidelity: cyclictest alone on CPUs {cpus[0]} and {cpus[1]} for {CASE['duration']:g} s after run {i + 1} ...")
         rows[-1]["machine"] = machine_alone(period, CASE["duration"], cpus)
     say("fidelity: cyclictest, same invocation ...")
-    try:
-        cyc = run_cyclictest(period_us=int(round(period * 1e6)), loops=int(CASE["duration"] / period), priority=80)
-    except (CyclictestMissing, Exception) as exc:  # noqa: BLE001 - reported in the table
-        cyc = {"error": str(exc)}
+    cyc = _cyclictest(period_us=int(round(period * 1e6)), loops=int(CASE["duration"] / period), priority=80)
     ours = wake_percentiles(np.concatenate(wakes)) if wakes else {}
     return summarise({"date": time.strftime("%Y-%m-%d %H:%M"), "case": CASE, "period_s": period,
                       "pipeline": pipeline, "reference": {"settled_ec_rms_um": ref_rms, "settled_ec_max_um": ref_max},
