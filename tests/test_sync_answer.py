@@ -9,12 +9,12 @@ from dataclasses import replace
 import can
 import numpy as np
 
+import hil.config
 from hil.can import cia
 from hil.can import schedule as cs
 from hil.can.bus import open_bus
 from hil.config import BusConfig, RunConfig
 from plant_fmu.cia402 import MODE_CST, State
-import hil.config
 from plant_fmu.plant import Plant, _NoBus
 from plant_fmu.sync_answer import SyncAnswer
 

@@ -2,8 +2,9 @@
 
 `setup_realtime` tunes the calling thread/process (SCHED_FIFO, mlockall, CPU affinity, 1 ns timer
 slack, frozen and disabled gc) and holds the CPUs' PM QoS latency at 0 while the process runs.
-Every step degrades to a warning: nothing here raises because the host refused a privilege. `restore` undoes what `setup_realtime` changed; `realtime(...)` is the
-same pair as a context manager.
+Every step degrades to a warning: nothing here raises because the host refused a privilege.
+`restore` undoes what `setup_realtime` changed; `realtime(...)` is the same pair as a context
+manager.
 
 The loop clocks are in hil.rt.clock.
 """
