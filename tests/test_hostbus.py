@@ -1,4 +1,4 @@
-"""hostbus: the python-can interface over AF_UNIX datagram sockets (hil.can.hostbus).
+"""hostbus: the python-can interface over AF_UNIX sequenced-packet connections (hil.can.hostbus).
 
 Peers run as separate processes (PEER below) driven by JSON lines on stdin/stdout, each reply
 awaited for a bounded time; every one is stopped by its PID when its test ends. Every test uses
@@ -15,9 +15,11 @@ import shutil
 import signal
 import socket
 import stat
+import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 import can
@@ -60,7 +62,7 @@ for line in sys.stdin:
             msg = can.Message(**f)
             sent.append(time.time())
             bus.send(msg)
-        reply(sent=sent, dropped=dict(bus.dropped))
+        reply(sent=sent, dropped=dict(bus.send_dropped))
     elif op == "recv":
         got = []
         end = time.monotonic() + cmd["timeout"]
@@ -73,7 +75,13 @@ for line in sys.stdin:
                 got.append(as_dict(m))
         reply(frames=got)
     elif op == "peers":
-        reply(peers=[name for name, _ in bus._current_peers()])
+        reply(peers=bus.peers())
+    elif op == "burst":
+        msg = can.Message(arbitration_id=0x100, is_extended_id=False, data=b"")
+        for i in range(cmd["n"]):
+            msg.data = i.to_bytes(4, "little")
+            bus.send(msg)
+        reply(dropped=dict(bus.send_dropped))
     elif op == "quit":
         break
 bus.shutdown()
@@ -186,7 +194,7 @@ def wait_for_peers(bus_or_peer, n: int, timeout: float = 5.0) -> list[str]:
         if isinstance(bus_or_peer, Peer):
             names = bus_or_peer.call("peers")["peers"]
         else:
-            names = [name for name, _ in bus_or_peer._current_peers()]
+            names = bus_or_peer.peers()
         if len(names) == n or time.monotonic() > end:
             assert len(names) == n, f"expected {n} peers, have {names}"
             return names
@@ -296,14 +304,10 @@ class _SoftwareFiltered(HostBus):
     """python-can's fallback: filters applied in BusABC.recv, one frame per _recv_internal."""
 
     def _apply_filters(self, filters):
-        raise NotImplementedError
+        super()._apply_filters(None)
 
     def _recv_internal(self, timeout):
-        filters, self._filters_c = self._filters_c, None
-        try:
-            msg, _ = super()._recv_internal(timeout)
-        finally:
-            self._filters_c = filters
+        msg, _ = super()._recv_internal(timeout)
         return msg, False
 
 
@@ -329,8 +333,9 @@ def check_no_echo(make_bus, peers):
 class _Echoing(HostBus):
     def send(self, msg, timeout=None):
         super().send(msg, timeout)
-        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as me:
-            me.sendto(self._encode(msg), self.path)
+        with socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET) as me:
+            me.connect(self.path)
+            me.send(self._encode(msg)[:8] + struct.pack("=q", time.time_ns()) + self._encode(msg)[16:])
 
 
 def test_no_echo(buses, peers):
@@ -347,6 +352,7 @@ def test_fileno_works_with_select(buses, peers):
     rx = buses("sel")
     tx = peers("sel")
     wait_for_peers(tx, 1)
+    assert rx.recv(0) is None  # (the peer's connection made the fd readable: it is accepted now)
     assert select.select([rx], [], [], 0)[0] == []
     assert select.select([rx.fileno()], [], [], 0)[0] == []
     tx.call("send", frames=[frame(0x10, b"\x01")])
@@ -374,11 +380,11 @@ def check_timestamps(make_bus, peers):
 
 
 class _StampedOnRead(HostBus):
-    def _read(self):
-        msg = super()._read()
+    def _recv_internal(self, timeout):
+        msg, filtered = super()._recv_internal(timeout)
         if msg is not None:
             msg.timestamp = time.time()
-        return msg
+        return msg, filtered
 
 
 def test_timestamps_are_the_senders_clock_at_send(buses, peers):
@@ -428,7 +434,7 @@ def test_sockets_are_unix_sockets_of_this_machine_only(peers, runtime):
         assert inodes <= set(unix), f"peer {p.pid} has a socket that is not AF_UNIX"
         assert any(unix[i].endswith(p.path) for i in inodes)
     ss_inet = subprocess.run(["ss", "-tunap"], capture_output=True, text=True, timeout=10, check=True).stdout
-    ss_unix = subprocess.run(["ss", "-xp"], capture_output=True, text=True, timeout=10, check=True).stdout
+    ss_unix = subprocess.run(["ss", "-xap"], capture_output=True, text=True, timeout=10, check=True).stdout
     for p in (a, b):
         assert f"pid={p.pid}," not in ss_inet
         assert f"pid={p.pid}," in ss_unix and p.path in ss_unix
@@ -445,7 +451,8 @@ def test_sockets_are_unix_sockets_of_this_machine_only(peers, runtime):
     assert not os.path.exists(chan), "the channel directory outlived its last instance"
 
 
-def check_killed_peer_is_dropped_and_cleaned(make_bus, peers):
+def test_killed_peer_is_dropped_and_its_file_removed(buses, peers):
+    make_bus = buses
     survivor = make_bus("kill")
     victim, other = peers("kill"), peers("kill")
     wait_for_peers(survivor, 2)
@@ -455,33 +462,19 @@ def check_killed_peer_is_dropped_and_cleaned(make_bus, peers):
     survivor.send(can.Message(arbitration_id=0x1, data=b"\x01", is_extended_id=False))
     assert len(other.call("recv", n=1, timeout=2)["frames"]) == 1
     survivor.send(can.Message(arbitration_id=0x2, data=b"\x02", is_extended_id=False))
-    assert [n for n, _ in survivor._current_peers()] == [os.path.basename(other.path)]
+    assert survivor.peers() == [os.path.basename(other.path)]
     assert not os.path.exists(victim.path), "the dead peer's socket file was not removed"
     assert len(other.call("recv", n=1, timeout=2)["frames"]) == 1
-
-
-class _NeverCleans(HostBus):
-    def _refuse(self, name):
-        self._refused.add(name)
-
-
-def test_killed_peer_is_dropped_and_its_file_removed(buses, peers):
-    check_killed_peer_is_dropped_and_cleaned(buses, peers)
-
-
-def test_killed_peer_broken_variant_fails(buses, peers):
-    with pytest.raises(AssertionError, match="socket file was not removed"):
-        check_killed_peer_is_dropped_and_cleaned(lambda ch, **kw: buses(ch, cls=_NeverCleans, **kw), peers)
 
 
 def test_refusing_peer_of_a_live_process_is_dropped_but_its_file_kept(buses):
     bus = buses("stale")
     stale = os.path.join(bus.directory, f"{os.getpid()}-deadbeef.sock")
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     s.bind(stale)
     s.close()  # a closed socket whose file remains: it refuses
     bus.send(can.Message(arbitration_id=0x1, data=b"", is_extended_id=False))
-    assert bus._current_peers() == ()
+    assert bus.peers() == []
     assert os.path.exists(stale)  # its owner (this process) is alive
     bus.send(can.Message(arbitration_id=0x1, data=b"", is_extended_id=False))
     os.unlink(stale)
@@ -499,55 +492,160 @@ def test_shutdown_removes_socket_and_directory_after_a_failed_test_too(runtime):
         bus.send(can.Message(arbitration_id=0x1, is_extended_id=False))
 
 
-# -- membership cache --------------------------------------------------------------------------
-def check_listing_is_cached(make_bus):
-    a = make_bus("cache")
-    b = make_bus("cache")
-    assert [n for n, _ in a._current_peers()] == [os.path.basename(b.path)]
-    time.sleep(hostbus.RACY_NS / 1e9 + 0.01)
-    a._current_peers()
-    scans = []
-    real = a._rescan
-    a._rescan = lambda: (scans.append(1), real())
+# -- membership ------------------------------------------------------------------------------
+def test_members_that_come_and_go_are_noticed(buses):
+    a = buses("members")
+    b = buses("members")
+    assert a.peers() == [os.path.basename(b.path)]
     for _ in range(100):
         a.send(can.Message(arbitration_id=0x1, data=b"", is_extended_id=False))
-        assert b.recv(0) is not None
-    assert scans == [], "the directory was listed again although it did not change"
-    c = make_bus("cache")
+        assert b.recv(1) is not None
+    c = buses("members")
+    time.sleep(0.002)  # a sender looks at its channel's directory every millisecond at most
     a.send(can.Message(arbitration_id=0x2, data=b"", is_extended_id=False))
-    assert scans, "a new member was not noticed"
     for rx in (b, c):
-        msg = rx.recv(0)
+        msg = rx.recv(1)
         assert msg is not None and msg.arbitration_id == 0x2
+    b.shutdown()
+    a.send(can.Message(arbitration_id=0x3, data=b"", is_extended_id=False))
+    assert a.peers() == [os.path.basename(c.path)]
+    assert c.recv(1).arbitration_id == 0x3
 
 
-class _NoCache(HostBus):
-    def _current_peers(self):
-        self._rescan()
-        return self._peers
-
-
-def test_directory_listing_is_cached_until_it_changes(buses):
-    check_listing_is_cached(buses)
-
-
-def test_listing_cache_broken_variant_fails(buses):
-    with pytest.raises(AssertionError, match="listed again although it did not change"):
-        check_listing_is_cached(lambda ch, **kw: buses(ch, cls=_NoCache, **kw))
-
-
-# -- full queues -------------------------------------------------------------------------------------
-def test_a_full_peer_queue_drops_frames_instead_of_blocking(buses):
+# -- the queue --------------------------------------------------------------------------------
+def test_a_receiver_behind_by_hundreds_of_frames_loses_none_and_beyond_the_queue_is_told(buses):
     tx, rx = buses("full"), buses("full")
-    n = 200
+    n = 5000
     for i in range(n):
-        tx.send(can.Message(arbitration_id=0x100, data=i.to_bytes(2, "little"), is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x100, data=i.to_bytes(2, "little"), is_extended_id=False), timeout=0)
     got = []
     while (msg := rx.recv(0)) is not None:
         got.append(int.from_bytes(msg.data, "little"))
-    dropped = tx.dropped[os.path.basename(rx.path)]
-    assert 0 < len(got) < n and dropped == n - len(got)
+    lost_for_rx = tx.send_dropped[os.path.basename(rx.path)]
+    assert len(got) >= 500, f"only {len(got)} frames queued for a receiver that fell behind"
     assert got == list(range(len(got)))  # the first ones made it, in order
+    assert lost_for_rx == n - len(got) > 0
+    assert rx.dropped == 0  # not told yet: no frame has reached it since
+    tx.send(can.Message(arbitration_id=0x101, data=b"", is_extended_id=False))
+    assert rx.recv(1).arbitration_id == 0x101
+    assert rx.dropped == lost_for_rx, "the receiver was not told what it lost"
+
+
+def test_a_send_with_a_timeout_to_a_full_receiver_raises_a_can_operation_error(buses):
+    tx, _receiver = buses("tmo"), buses("tmo")
+    msg = can.Message(arbitration_id=0x100, data=b"\x01", is_extended_id=False)
+    while not tx.send_dropped:
+        tx.send(msg, timeout=0)
+    t0 = time.monotonic()
+    with pytest.raises(can.CanOperationError, match="had no room for frame 0x100 within 0.05 s"):
+        tx.send(msg, timeout=0.05)
+    assert time.monotonic() - t0 >= 0.05
+    t0 = time.monotonic()
+    tx.send(msg)  # no timeout: a receiver that took nothing in stall_s is stopped: no wait, no error
+    tx.send(msg)
+    assert time.monotonic() - t0 < hostbus.STALL_S * 2 + 0.5
+
+
+def test_a_receiver_that_stops_for_a_second_sees_its_loss_counted(peers, buses):
+    """2000 frames sent while the receiver reads nothing for 1 s: it loses none of the first
+    several hundred, and its drop count is what it lost."""
+    rx = buses("stop")
+    tx = peers("stop")
+    wait_for_peers(tx, 1)
+    t0 = time.monotonic()
+    dropped = tx.call("burst", n=2000)["dropped"]
+    time.sleep(max(0.0, 1.0 - (time.monotonic() - t0)))
+    tx.call("send", frames=[frame(0x7FF, b"")])  # the next frame tells it what it lost
+    got = []
+    while (msg := rx.recv(0.2)) is not None and msg.arbitration_id != 0x7FF:
+        got.append(int.from_bytes(msg.data, "little"))
+    assert got[:500] == list(range(500)), "a receiver behind by hundreds of frames lost some"
+    assert got == sorted(set(got)), "out of order or duplicated"
+    assert rx.dropped == 2000 - len(got) == sum(dropped.values())
+
+
+BURST_READER = r"""
+import json, os, sys, time
+import can
+bus = can.Bus(interface="hostbus", channel=sys.argv[1])
+reader = can.BufferedReader()
+notifier = can.Notifier(bus, [reader])
+print(json.dumps({"ready": True}), flush=True)
+got, end = [], time.monotonic() + 60
+while len(got) < int(sys.argv[2]) and time.monotonic() < end:
+    msg = reader.get_message(0.5)
+    if msg is not None:
+        got.append(int.from_bytes(msg.data, "little"))
+notifier.stop()
+print(json.dumps({"got": got, "dropped": bus.dropped}), flush=True)
+bus.shutdown()
+"""
+
+
+def test_a_burst_from_another_process_arrives_complete_through_a_notifier(buses, runtime):
+    n = 10_000
+    reader = subprocess.Popen([sys.executable, "-c", BURST_READER, "burst", str(n)], stdout=subprocess.PIPE,
+                              text=True, env=dict(os.environ, XDG_RUNTIME_DIR=runtime))
+    try:
+        assert json.loads(reader.stdout.readline())["ready"]
+        tx = buses("burst")
+        msg = can.Message(arbitration_id=0x100, is_extended_id=False, data=b"")
+        for i in range(n):
+            msg.data = i.to_bytes(4, "little")
+            tx.send(msg)
+        out = json.loads(reader.stdout.readline())
+    finally:
+        if reader.poll() is None:
+            reader.kill()
+        reader.wait(timeout=10)
+    assert out["got"] == list(range(n)), f"{len(out['got'])} of {n}, dropped {out['dropped']}"
+
+
+def test_every_hostbus_error_is_a_can_error(runtime, buses):
+    errors = []
+    for attempt in (lambda: HostBus("a/b"), lambda: HostBus("x", poll_us=-1),
+                    lambda: HostBus("x", can_filters=[{"can_id": 1}]),
+                    lambda: buses("x", fd=False).send(can.Message(arbitration_id=1, is_fd=True, data=b"")),
+                    lambda: buses("x").send(can.Message(arbitration_id=0x800, is_extended_id=False))):
+        try:
+            attempt()
+        except can.CanError as exc:
+            errors.append(exc)
+    assert len(errors) == 5 and all(isinstance(e, BusError) for e in errors)
+    bus = buses("y")
+    bus.shutdown()
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        bus.recv(0)
+
+
+def test_shutdown_wakes_a_receive_blocked_in_another_thread(runtime):
+    bus = HostBus("wake")
+    out = []
+
+    def receive():
+        try:
+            out.append(bus.recv(None))
+        except can.CanError as exc:
+            out.append(exc)
+
+    t = threading.Thread(target=receive)
+    t.start()
+    time.sleep(0.2)
+    assert t.is_alive()
+    bus.shutdown()
+    t.join(5)
+    assert not t.is_alive() and isinstance(out[0], can.CanOperationError)
+
+
+def test_receive_own_messages_come_back_in_order_with_the_others(buses):
+    a = buses("own", receive_own_messages=True)
+    b = buses("own")
+    a.send(can.Message(arbitration_id=0x1, data=b"", is_extended_id=False))
+    b.send(can.Message(arbitration_id=0x2, data=b"", is_extended_id=False))
+    a.send(can.Message(arbitration_id=0x3, data=b"", is_extended_id=False))
+    assert [a.recv(1).arbitration_id for _ in range(3)] == [1, 2, 3]
+    assert [b.recv(1).arbitration_id for _ in range(2)] == [1, 3]
+    assert a.recv(0) is None and b.recv(0) is None
 
 
 # -- receive with polling ----------------------------------------------------------------------------
@@ -581,11 +679,6 @@ def test_bad_channel_names_give_a_clear_bus_error(runtime, channel, words):
         can.Bus(interface="hostbus", channel=channel)
     assert words in str(err.value) and repr(channel) in str(err.value)
     assert not os.path.exists(os.path.join(runtime, "hil-hostbus", "x" * 100))
-
-
-def test_receive_own_messages_is_refused(runtime):
-    with pytest.raises(BusError, match="receive_own_messages is not supported"):
-        HostBus("own", receive_own_messages=True)
 
 
 @pytest.mark.parametrize("msg, fd, words", [
@@ -629,12 +722,13 @@ def test_directory_with_group_or_other_access_is_refused(runtime):
 
 def test_malformed_datagrams_are_skipped_and_counted(buses):
     rx = buses("junk")
-    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     try:
-        for junk in (b"", b"\x01\x02", hostbus.HEADER.pack(0x10, 8, 0) + b"\x00",
-                     hostbus.HEADER.pack(0x10, 9, 0) + bytes(9), bytes(100)):
-            s.sendto(junk, rx.path)
-        s.sendto(hostbus.HEADER.pack(0x10, 1, 0) + b"\x07", rx.path)
+        s.connect(rx.path)
+        for junk in (b"\x01\x02", hostbus.HEADER.pack(0x10, 8, 0, 0, 0) + b"\x00",
+                     hostbus.HEADER.pack(0x10, 9, 0, 0, 0) + bytes(9), bytes(100), bytes(15)):
+            s.send(junk)
+        s.send(hostbus.HEADER.pack(0x10, 1, 0, 0, time.time_ns()) + b"\x07")
     finally:
         s.close()
     msg = rx.recv(0)
