@@ -16,6 +16,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hil.errors import ConfigError
+from hil.jit import jitable
 
 
 class ContourPoint(NamedTuple):
@@ -34,6 +35,7 @@ class ContourPoint(NamedTuple):
     alpha_ddot: float
 
 
+@jitable
 def tangent_angle(xd_dot, yd_dot, xd_ddot, yd_ddot, xd_dddot, yd_dddot):
     """alpha, alpha_dot, alpha_ddot of the tangent of a planar path from its derivatives.
 
@@ -49,6 +51,7 @@ def tangent_angle(xd_dot, yd_dot, xd_ddot, yd_ddot, xd_dddot, yd_dddot):
     return alpha, alpha_dot, alpha_ddot
 
 
+@jitable
 def task_matrices(alpha: float, alpha_dot: float, alpha_ddot: float):
     """T, T_dot, T_ddot of eq. (4) as row-major 2x2 tuples ((a, b), (c, d)).
 
@@ -79,15 +82,7 @@ class Ellipse:
         return 2.0 * math.pi / self.w
 
     def sample(self, t: float) -> ContourPoint:
-        a, b, w = self.a, self.b, self.w
-        s, c = math.sin(w * t), math.cos(w * t)
-        w2, w3 = w * w, w * w * w
-        xd, yd = a * s, -b * c + b
-        x1, y1 = a * w * c, b * w * s
-        x2, y2 = -a * w2 * s, b * w2 * c
-        x3, y3 = -a * w3 * c, -b * w3 * s
-        al, al1, al2 = tangent_angle(x1, y1, x2, y2, x3, y3)
-        return ContourPoint(xd, yd, x1, y1, x2, y2, x3, y3, al, al1, al2)
+        return ellipse_point(self.a, self.b, self.w, t)
 
     def distance(self, px: np.ndarray, py: np.ndarray, t_hint: np.ndarray) -> np.ndarray:
         """Exact geometric distance from points to the whole contour [m].
@@ -113,6 +108,19 @@ class Ellipse:
             if np.max(np.abs(step)) < 1e-15:
                 break
         return np.hypot(a * np.sin(phi) - px, -b * np.cos(phi) - py)
+
+
+@jitable
+def ellipse_point(a: float, b: float, w: float, t: float) -> ContourPoint:
+    """The point of x_d = a sin(w t), y_d = -b cos(w t) + b at time t, with its derivatives."""
+    s, c = math.sin(w * t), math.cos(w * t)
+    w2, w3 = w * w, w * w * w
+    xd, yd = a * s, -b * c + b
+    x1, y1 = a * w * c, b * w * s
+    x2, y2 = -a * w2 * s, b * w2 * c
+    x3, y3 = -a * w3 * c, -b * w3 * s
+    al, al1, al2 = tangent_angle(x1, y1, x2, y2, x3, y3)
+    return ContourPoint(xd, yd, x1, y1, x2, y2, x3, y3, al, al1, al2)
 
 
 CIRCLE = Ellipse("circle", 0.2, 0.2, 2.0)  # eq. (39)

@@ -31,6 +31,7 @@ from typing import Any
 import tomllib
 
 from hil.errors import ConfigError
+from hil.jit import jitable
 
 DESCRIPTION_VERSION = 1
 U_MAX_V = 10.0  # the law's saturation (paper: ±10 V)
@@ -38,6 +39,14 @@ INT16_MAX = 32767
 CIA402_SERVO_DEVICE_TYPE = 0x00020192  # 0x1000: CiA 402 (0x0192), servo drive (0x0002)
 CST_MODE = 10  # 0x6060: cyclic synchronous torque; 0x6502 bit 9 says the drive supports it
 CST_SUPPORTED_BIT = 1 << (CST_MODE - 1)
+
+
+@jitable
+def volts_to_code(u: float, code_per_volt: float, max_code: int) -> int:
+    """The law's volts -> 0x6071 [‰]: saturate at ±10 V, round half to even, clamp to ±max_code."""
+    u = min(U_MAX_V, max(-U_MAX_V, u))
+    c = round(u * code_per_volt)
+    return min(max_code, max(-max_code, c))
 
 
 @dataclass(frozen=True)
@@ -87,9 +96,7 @@ class AxisDrive:
         u = float(u)
         if u != u:  # NaN: command nothing rather than something arbitrary
             raise ValueError("target voltage is NaN")
-        u = min(U_MAX_V, max(-U_MAX_V, u))
-        c = round(u * self.code_per_volt)
-        return int(min(self.max_code, max(-self.max_code, c)))
+        return int(volts_to_code(u, self.code_per_volt, self.max_code))
 
     def code_to_volts(self, c: int) -> float:
         """0x6071 [‰] -> the law's volts (what the drive applies, in the law's unit)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from hil.contours import ContourPoint
+from hil.jit import jitable
 
 from .gains import ArcGains
 from .projection import adapt
@@ -14,11 +15,13 @@ class AdaptiveState(NamedTuple):
     theta_hat: tuple  # 8 estimates, ordered as gains.THETA_NAMES
 
 
+@jitable
 def axis_command(T, ut_c: float, ut_t: float) -> tuple[float, float]:
     """u = T u_t: the task-frame command back in the axis frame (T^-1 = T)."""
     return T[0][0] * ut_c + T[0][1] * ut_t, T[1][0] * ut_c + T[1][1] * ut_t
 
 
+@jitable
 def arc_step(gains: ArcGains, state: AdaptiveState, x, y, vx, vy, ref: ContourPoint, Ts: float):
     """u_t = -Psi theta_hat - Ks s;  theta_hat' = Proj(Gamma Psi^T s). Returns (u_x, u_y, state', errors)."""
     err = task_errors(x, y, vx, vy, ref)

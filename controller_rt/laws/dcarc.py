@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from hil.contours import ContourPoint
+from hil.jit import jitable
 
 from .arc import AdaptiveState, axis_command
 from .gains import DcarcGains
@@ -9,6 +10,7 @@ from .projection import adapt
 from .regressor import desired_regressor, psi_times, psi_transpose_times, task_errors
 
 
+@jitable
 def dcarc_step(gains: DcarcGains, state: AdaptiveState, x, y, vx, vy, ref: ContourPoint, Ts: float):
     """u_t = -Psi_d theta_hat - Ks s - K_eps eps - Ka |eps|^2 s;  theta_hat' = Proj(Gamma Psi_d^T s)."""
     err = task_errors(x, y, vx, vy, ref)

@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from hil.contours import ContourPoint
+from hil.jit import jitable
 
 from .gains import PidGains
 from .regressor import task_errors
@@ -14,6 +15,7 @@ class PidState(NamedTuple):
     integral_y: float = 0.0
 
 
+@jitable
 def pid_step(gains: PidGains, state: PidState, x, y, vx, vy, ref: ContourPoint, Ts: float):
     """u_i = Kp e_i + Ki int(e_i) + Kd e_i', with e = q_d - q. Returns (u_x, u_y, state', errors)."""
     err = task_errors(x, y, vx, vy, ref)

@@ -40,10 +40,12 @@ import math
 from typing import NamedTuple
 
 from hil.contours import ContourPoint, task_matrices
+from hil.jit import jitable
 
 TWO_OVER_PI = 2.0 / math.pi
 
 
+@jitable
 def smooth_sign(v: float, gain: float) -> float:
     """S_f(v) = 2/pi atan(gain v), the paper's smooth friction shape (C2)."""
     return TWO_OVER_PI * math.atan(gain * v)
@@ -65,6 +67,7 @@ class TaskErrors(NamedTuple):
     T_ddot: tuple
 
 
+@jitable
 def task_errors(x: float, y: float, vx: float, vy: float, ref: ContourPoint) -> TaskErrors:
     T, Td, Tdd = task_matrices(ref.alpha, ref.alpha_dot, ref.alpha_ddot)
     ex, ey = x - ref.xd, y - ref.yd
@@ -77,6 +80,7 @@ def task_errors(x: float, y: float, vx: float, vy: float, ref: ContourPoint) -> 
     return TaskErrors(ex, ey, exd, eyd, eps_c, eps_t, epsd_c, epsd_t, T, Td, Tdd)
 
 
+@jitable
 def _psi_from_axis_terms(T, a1, a2, v1, v2, f1, f2):
     """Psi = -T [diag(a) | diag(v) | diag(f) | -I] as two rows of 8."""
     t00, t01 = T[0]
@@ -87,6 +91,7 @@ def _psi_from_axis_terms(T, a1, a2, v1, v2, f1, f2):
     )
 
 
+@jitable
 def regressor(err: TaskErrors, vx: float, vy: float, ref: ContourPoint, Lambda, sf_gain: float):
     """Psi(q, q', t) of (21), 2x8."""
     T, Td, Tdd = err.T, err.T_dot, err.T_ddot
@@ -103,6 +108,7 @@ def regressor(err: TaskErrors, vx: float, vy: float, ref: ContourPoint, Lambda, 
     )
 
 
+@jitable
 def desired_regressor(T, ref: ContourPoint, sf_gain: float):
     """Psi_d(q_d, q_d', t) of Section V: Psi with the desired states (eps = 0)."""
     return _psi_from_axis_terms(
@@ -111,13 +117,20 @@ def desired_regressor(T, ref: ContourPoint, sf_gain: float):
     )
 
 
+@jitable
 def psi_times(psi, theta) -> tuple[float, float]:
     """Psi theta, a 2-vector."""
     r0, r1 = psi
-    return (sum(p * t for p, t in zip(r0, theta)), sum(p * t for p, t in zip(r1, theta)))
+    return (0.0 + r0[0] * theta[0] + r0[1] * theta[1] + r0[2] * theta[2] + r0[3] * theta[3] + r0[4] * theta[4]
+            + r0[5] * theta[5] + r0[6] * theta[6] + r0[7] * theta[7],
+            0.0 + r1[0] * theta[0] + r1[1] * theta[1] + r1[2] * theta[2] + r1[3] * theta[3] + r1[4] * theta[4]
+            + r1[5] * theta[5] + r1[6] * theta[6] + r1[7] * theta[7])
 
 
+@jitable
 def psi_transpose_times(psi, s_c: float, s_t: float) -> tuple[float, ...]:
     """tau = Psi^T s (27), an 8-vector."""
     r0, r1 = psi
-    return tuple(p0 * s_c + p1 * s_t for p0, p1 in zip(r0, r1))
+    return (r0[0] * s_c + r1[0] * s_t, r0[1] * s_c + r1[1] * s_t, r0[2] * s_c + r1[2] * s_t,
+            r0[3] * s_c + r1[3] * s_t, r0[4] * s_c + r1[4] * s_t, r0[5] * s_c + r1[5] * s_t,
+            r0[6] * s_c + r1[6] * s_t, r0[7] * s_c + r1[7] * s_t)
