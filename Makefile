@@ -10,6 +10,7 @@ $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test,views,campaign]'
+	$(VENV)/bin/hil build --quiet
 	touch $@
 
 setup: $(VENV)/.installed
@@ -18,6 +19,7 @@ paper: setup
 	$(VENV)/bin/hil paper --out $(OUT)
 
 test: setup
+	scripts/install-test-deps
 	$(PY) -m pytest -q -rs
 
 clean:

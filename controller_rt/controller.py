@@ -7,9 +7,11 @@ from pathlib import Path
 
 from hil.can import schedule as cs
 from hil.can.bus import open_bus
+from hil.can.canio import canio_for
 from hil.can.faults import wrap
 from hil.config import BusConfig, RunConfig
 from hil.faults import Fault
+from hil.native import NativeBuildError
 from hil.rt.clock import DeadlineClock, NaiveClock
 from hil.rt.setup import (
     GIL_SWITCH_S,
@@ -24,8 +26,15 @@ from .cyclic import CyclicMaster, EnvelopeStop
 from .envelope import Limits
 from .laws.gains_file import load_run_gains
 from .master import DriveMaster
+from .native import NativeMaster
 
 log = logging.getLogger("hil.controller")
+
+
+def native_cycle_applies(cfg: RunConfig) -> bool:
+    """Whether the cycle runs in C: everywhere but the deliberately broken loops of the timing
+    tests (a naive or catch-up clock, a slow law), which are Python's."""
+    return cfg.clock == "deadline" and not cfg.slow_every
 
 
 class ControllerRole:
@@ -48,18 +57,40 @@ class ControllerRole:
         self.core = ControllerCore(cfg.controller, cfg.contour, cfg.period, units=self.drives.axes,
                                    gain_scale=cfg.gain_scale, gains=load_run_gains(cfg))
         helpers_off_loop_cpu(cfg, cfg.controller_cpu)
-        self.telemetry = RoleTelemetry(cfg, "controller")
-        # polling pays across processes; between threads of one process it only fights for the GIL.
-        # (Realtime: polling for the TPDO, after a sleep that ended shortly before it usually came,
-        # read it 7 µs sooner but skipped 2-20 times more ticks: 2026-12-18, interleaved runs)
-        spin_s = 0.0 if self.bus_config.in_process else cfg.poll_us * 1e-6
-        self.cyclic = CyclicMaster(self.bus, self.profile, self.core, cfg.cycles, spin_s=spin_s,
-                                   record_path=Path(cfg.out) / "controller.rec" if cfg.out and not dry_run else None,
-                                   publish=self.telemetry.push,
-                                   limits=Limits.from_dict({**self.drives.envelope, **cfg.envelope}))
-        self.cyclic.slow_every, self.cyclic.slow_us = cfg.slow_every, cfg.slow_us
-        self.cyclic.heartbeat = DriveMaster.heartbeat_message()
-        self.cyclic.heartbeat_every = max(1, round(cfg.heartbeat_ms * 1e-3 / cfg.period))
+        try:
+            io = canio_for(self.bus) if native_cycle_applies(cfg) else None
+        except NativeBuildError as exc:
+            log.warning("controller: the cyclic path runs in Python (its C loop is not available: %s)", exc)
+            io = None
+        # the loop in C takes no GIL: the role's Python threads stay off real-time priorities
+        self.telemetry = RoleTelemetry(cfg, "controller", loop_in_python=io is None)
+        record_path = Path(cfg.out) / "controller.rec" if cfg.out and not dry_run else None
+        limits = Limits.from_dict({**self.drives.envelope, **cfg.envelope})
+        heartbeat_every = max(1, round(cfg.heartbeat_ms * 1e-3 / cfg.period))
+        self.cycle_in = "python"
+        self.cyclic = None
+        if io is not None:
+            try:
+                self.cyclic = NativeMaster(io, self.profile, self.core, cfg.cycles, poll_us=cfg.poll_us,
+                                           publish_rows=self.telemetry.push_rows, limits=limits,
+                                           record_path=record_path,
+                                           heartbeat_id=DriveMaster.heartbeat_message().arbitration_id,
+                                           heartbeat_every=heartbeat_every,
+                                           realtime_setup=lambda: setup_realtime(priority=cfg.rt_priority or None,
+                                                                                 cpu=cfg.controller_cpu),
+                                           # the loop sends the heartbeat from its first SYNC on
+                                           on_start=lambda: self.master.stop_heartbeat())
+                self.cycle_in = "c"
+            except (NativeBuildError, ImportError) as exc:
+                log.warning("controller: the cyclic path runs in Python (its C loop is not available: %s)", exc)
+        if self.cyclic is None:
+            # polling pays across processes; between threads of one process it only fights for the GIL
+            spin_s = 0.0 if self.bus_config.in_process else cfg.poll_us * 1e-6
+            self.cyclic = CyclicMaster(self.bus, self.profile, self.core, cfg.cycles, spin_s=spin_s,
+                                       record_path=record_path, publish=self.telemetry.push, limits=limits)
+            self.cyclic.slow_every, self.cyclic.slow_us = cfg.slow_every, cfg.slow_us
+            self.cyclic.heartbeat = DriveMaster.heartbeat_message()
+            self.cyclic.heartbeat_every = heartbeat_every
         self.cyclic.detections.on_event = lambda **record: self.telemetry.event("detected", **record)
         self.setup_report = ""
         self.outcome = "completed"
@@ -73,6 +104,7 @@ class ControllerRole:
                 "reason": self.stop_reason, "stop_cycle": self.stop_cycle,
                 "detections": self.cyclic.detections.to_list(),
                 "confirmed_disabled": self.master.confirmed_disabled,
+                "loop": {"cycle_in": self.cycle_in, "cpu_share": getattr(self.cyclic, "cpu_share", None)},
                 "bus_faults": self.bus_faults.stats() if self.bus_faults else [],
                 "bus_errors": self.bus_faults.bus_errors if self.bus_faults else 0}
 
@@ -105,7 +137,17 @@ class ControllerRole:
                 on_enabled()
             if self.bus_config.kernel_filters:
                 bus.set_filters(cs.controller_can_filters(self.profile))
-            if cfg.mode == "realtime":
+            if cfg.mode == "realtime" and self.cycle_in == "c":
+                try:
+                    if cfg.pipeline:
+                        self.cyclic.run_pipelined(progress=progress)
+                    else:
+                        self.cyclic.run_realtime(progress=progress)
+                finally:
+                    self.setup_report = self.cyclic.setup_report
+                    log.info("real-time setup of the loop's thread:\n%s", self.setup_report)
+                    self.master.start_heartbeat()
+            elif cfg.mode == "realtime":
                 self.setup_report = format_setup(setup_realtime(priority=cfg.rt_priority or None,
                                                                 cpu=cfg.controller_cpu))
                 log.info("real-time setup:\n%s", self.setup_report)
@@ -140,7 +182,11 @@ class ControllerRole:
             self.master.cycles_done = self.cyclic.last_k + 1
             if booted or not clean:
                 try:
-                    self.master.shutdown(verify=clean, confirm=booted and not clean)
+                    ended = getattr(self.cyclic, "end_confirmed", None)
+                    self.master.shutdown(verify=clean, confirm=booted and not clean and ended is None,
+                                         ended_by_loop=ended is not None)
+                    if ended is not None:
+                        self.master.confirmed_disabled = ended
                 except Exception as exc:  # the drives may be gone already
                     log.warning("shutdown: %s", exc)
             try:

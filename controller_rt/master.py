@@ -377,12 +377,14 @@ class DriveMaster:
                 return True
         return False
 
-    def shutdown(self, verify: bool = True, confirm: bool | None = None) -> None:
+    def shutdown(self, verify: bool = True, confirm: bool | None = None, ended_by_loop: bool = False) -> None:
         """Disable the drives and stop them: RPDO controlword Shutdown with zero torque, one SYNC so
-        a synchronous RPDO takes effect, then (normal exit) an SDO check, then NMT stop."""
-        for cob_id, data in self.profile.encode_rpdo(cia.CONTROLWORD_SHUTDOWN, 0, 0):
-            self.bus.send(self.profile.message(cob_id, data))
-        self.bus.send(self.profile.sync_message(self.cycles_done))
+        a synchronous RPDO takes effect (unless the cyclic loop ended the run so itself,
+        `ended_by_loop`), then (normal exit) an SDO check, then NMT stop."""
+        if not ended_by_loop:
+            for cob_id, data in self.profile.encode_rpdo(cia.CONTROLWORD_SHUTDOWN, 0, 0):
+                self.bus.send(self.profile.message(cob_id, data))
+            self.bus.send(self.profile.sync_message(self.cycles_done))
         problems = []
         if confirm if confirm is not None else not verify:  # after a fault: the drives' TPDOs must say so
             self.confirmed_disabled = self._confirm_disabled()

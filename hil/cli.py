@@ -285,6 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("monitor", "hil.telemetry.monitor", "live terminal view of the current or a named run"),
             ("view", "hil.telemetry.view", "watch a run live in Rerun or Foxglove, or a recording"),
             ("build-fmu", "plant_fmu.build", "build the gantry FMUs (FMI 2.0 and 3.0) into the cache"),
+            ("build", "hil.experiments.build", "compile everything the bench compiles (FMUs, C libraries, laws) into the cache"),
             ("busload", "hil.can.busload", "worst-case bus time of one cycle's CANopen frames")):
         mod = importlib.import_module(module)
         p = sub.add_parser(name, help=text)

@@ -41,6 +41,10 @@ class ExperimentSet:
     d_on_s: float
     d_off_s: float
 
+    def cycles(self, period: float) -> tuple[int, int]:
+        """(the first cycle of the disturbance, the first cycle after it)."""
+        return _first_cycle(self.d_on_s, period), _first_cycle(self.d_off_s, period)
+
     def disturbance(self, k: int, period: float) -> tuple[float, float]:
         """(d_x, d_y) [V] applied from SYNC k on. Switched on the cycle index, so that every role
         (reference, plant, lockstep or realtime) switches in the same cycle: on from the first k

@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
 
         plant = keep["role"] = Plant(cfg, exit_on_stop=not args.serve_forever)
         plant.open()
-        if cfg.mode == "realtime" and (cfg.rt_priority or cfg.plant_cpu is not None):
+        if cfg.mode == "realtime" and (cfg.rt_priority or cfg.plant_cpu is not None) and plant.cycle_in == "python":
 
             prio = max(1, cfg.rt_priority - 1) if cfg.rt_priority else None
             log.info("real-time setup:\n%s", format_setup(setup_realtime(priority=prio, cpu=cfg.plant_cpu)))

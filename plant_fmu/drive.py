@@ -251,6 +251,13 @@ class DriveNode:
             self.sync_at = now_us
             self._sync_lost = False
 
+    def saw_rpdo(self, now_us: int) -> None:
+        """An RPDO was processed at `now_us` (the native loop took it in its window)."""
+        self._outside_window = False
+        self.rpdo_at = now_us
+        self._rpdo_lost = False
+        self.rpdo_fresh = True
+
     def rpdo_window(self, now_us: int) -> CommError | None:
         """An RPDO came at `now_us`: None if it is to be processed (then the deadline restarts),
         else why not (the synchronous window 0x1007 had closed), the first of an episode only

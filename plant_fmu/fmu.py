@@ -311,15 +311,21 @@ class GantryFMU:
         return e[0], e[1], r[0], r[1], r[2], r[3], r[4], r[5]
 
     def c_hot_path(self) -> dict | None:
-        """What C code needs to run the hot path itself (plant_fmu.sync_answer): the component, the
-        FMI 2 functions' addresses and the value references, as this runner calls them; None for
-        FMI 3 (its runner is Python only)."""
-        if self.fmi_version != "2.0" or self._closed_flag:
+        """What C code needs to run the hot path itself (plant_fmu.native): the component, the
+        FMI functions' addresses (by their FMI 2 roles) and the value references, as this runner
+        calls them; None once closed."""
+        if self._closed_flag:
             return None
-        fn = {name: ctypes.cast(self._fn[f"fmi2{name}"], ctypes.c_void_p).value
-              for name in ("SetReal", "GetReal", "GetInteger", "DoStep")}
+        if self.fmi_version == "2.0":
+            names = {"SetReal": "fmi2SetReal", "GetReal": "fmi2GetReal", "GetInteger": "fmi2GetInteger",
+                     "DoStep": "fmi2DoStep"}
+        else:
+            names = {"SetReal": "fmi3SetFloat64", "GetReal": "fmi3GetFloat64", "GetInteger": "fmi3GetInt32",
+                     "DoStep": "fmi3DoStep"}
+        fn = {role: ctypes.cast(self._fn[name], ctypes.c_void_p).value for role, name in names.items()}
         return {"component": self._c.value, "functions": fn, "vr_in": list(self._in_vr),
-                "vr_enc": list(self._enc_vr), "vr_out": list(self._out_vr), "n_out": self._out_n}
+                "vr_enc": list(self._enc_vr), "vr_out": list(self._out_vr), "n_out": self._out_n,
+                "fmi3": self.fmi_version != "2.0"}
 
     # ------------------------------------------------------------------ parameters
 

@@ -23,16 +23,16 @@ earliest it can come); at that SYNC the position is carried on from there to its
 for the TPDO, which goes out at once, and only then does the FMU step on to that time exactly
 (`_step_ahead`, `_extrapolated`): the physics leaves the SYNC-to-TPDO path.
 
-Realtime over hostbus, the plant waits for its frames in C (sync_answer.py, src/sync_answer.c),
-which answers the SYNC there and then, from the step ahead, before any Python runs, and holds
-back the cyclic RPDOs for Python to handle after the TPDOs are out (before the SYNC, as before);
-with an FMI 2 FMU it then steps the FMU exactly to the SYNC and ahead to the next, as above.
+Over hostbus and SocketCAN the cyclic path runs in C (native.py, src/cycle.c), with the same
+time model; this module then keeps the drives (NMT, SDO, CiA 402, monitors, EMCY) and takes the
+records. Elsewhere (udp_multicast, the in-process virtual bus, injected faults) it is Python's.
 """
 from __future__ import annotations
 
 import collections
 import logging
 import math
+import os
 import struct
 import time
 from dataclasses import replace
@@ -44,10 +44,13 @@ import numpy as np
 from hil.can import cia
 from hil.can import schedule as cs
 from hil.can.bus import open_bus, recv_spin
+from hil.can.canio import canio_for
 from hil.can.faults import wrap
 from hil.config import ENCODER_RESOLUTION_M, BusConfig, RunConfig
 from hil.drives import FMU_FORCE_CONSTANT
+from hil.errors import BusError
 from hil.faults import Detections, Fault
+from hil.native import NativeBuildError
 from hil.record import PLANT_DTYPE, PlantRow, RecordWriter
 from hil.rt.setup import helpers_off_loop_cpu
 from hil.telemetry.publisher import RoleTelemetry
@@ -57,7 +60,17 @@ from .cia402 import State
 from .drive import CommError, DriveNode
 from .faults import PlantFaults
 from .fmu import GantryFMU
-from .sync_answer import for_plant
+from .native import (
+    EV_FMU,
+    EV_FRAME,
+    EV_OUTSIDE_WINDOW,
+    EV_RPDO_LENGTH,
+    EV_SYNC_REPEATED,
+    EV_SYNCS_MISSED,
+    NativeLoop,
+    fields,
+    node_config,
+)
 
 log = logging.getLogger("hil.plant")
 
@@ -66,6 +79,7 @@ SYNC_LATE_S = 50e-6  # and poll until this long after, then block
 MAX_SYNC_GAP_US = 1_000_000  # a longer gap between two SYNCs is a step of the wall clock
 GRID_CREEP_S = 0.01e-6
 IDLE_S = 0.05  # the longest the loop blocks without a frame
+NATIVE_DRAIN_S = 0.005  # how often the drives take what the native loop handed over
 
 
 WARM_UP_SYNCS = 64
@@ -135,8 +149,7 @@ class Plant:
         self._fmu = fmu
         self.stop_requested = False
         self.counts = {"late_rpdo": 0, "bad_length": 0, "unknown_cob_id": 0, "sdo_aborts": 0, "syncs_ignored": 0,
-                       "syncs_missed": 0, "syncs_overtaken": 0, "syncs_answered_in_c": 0, "sync_answer_mismatch": 0, "rpdos_held_in_c": 0,
-                       "fmu_stepped_in_c": 0, "fmu_step_mismatch": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
+                       "syncs_missed": 0, "syncs_overtaken": 0, "syncs_repeated": 0, "rpdo_outside_window": 0, "rpdo_deadline": 0,
                        "sync_timeout": 0}
         self.unknown_ids: set[int] = set()
         self.rows = RecordWriter(Path(cfg.out) / "plant.rec" if cfg.out else None, PLANT_DTYPE)
@@ -169,7 +182,7 @@ class Plant:
         # the motor's true rated force -> the FMU's volts (as hil.drives.drive_to_fmu_volts)
         fc = params.get("force_constant", FMU_FORCE_CONSTANT)
         self._volts_per_code = [a.rated_force_N / 1000.0 / fc for a in axes]
-        self._experiment_set = cfg.experiment_set  # its disturbance, twice a cycle (on_sync, _arm_answer)
+        self._experiment_set = cfg.experiment_set
         self.fault_list = [Fault.from_dict(f) for f in cfg.faults]
         self.faults = PlantFaults(self.fault_list, cfg.period, on_event=self._event,
                                   axes=self.sim_drives.axes)
@@ -179,9 +192,12 @@ class Plant:
         self.was_operational = False
         self.telemetry = None
         self.publish = None
+        self.publish_rows = None
         self._late_events = 0
-        self._answer = None  # realtime over hostbus: the SYNC answered in C (sync_answer.py)
-        self._armed_for = None  # (cycle, statuswords, controlwords) the C answer is armed for
+        self._native: NativeLoop | None = None  # the cyclic path in C (native.py)
+        self._late_open = False  # the native loop's last row had no RPDO
+        self._pushed: tuple | None = None
+        self.cycle_in = "python"
 
     # -- set-up --------------------------------------------------------------------------------
     def open_scratch(self) -> None:
@@ -200,21 +216,30 @@ class Plant:
             self._bus = open_bus(BusConfig(**self.cfg.bus), node_ids=self.profile.node_ids)
         self._bus, self.bus_faults = wrap(self._bus, self.fault_list, self.cfg.period,
                                           self.cfg.mode == "lockstep", on_event=self._event)
-        if not BusConfig(**self.cfg.bus).in_process:
-            self._answer = for_plant(self._bus, self.cfg, self._period_us, MAX_SYNC_GAP_US, self._resolution)
-            if self._answer is not None and not self._answer.set_fmu(self._fmu, self._volts_per_code, self.cfg.period,
-                                                                     GRID_CREEP_S):
-                log.info("plant: the FMU is stepped in Python (FMI %s: C steps FMI 2 only)", self._fmu.fmi_version)
+        try:
+            # faults of the bus, the drives and the plant act each cycle in Python; a stall or a
+            # kill of a process does not
+            python_faults = any(f.category in ("bus", "drive", "plant") for f in self.fault_list)
+            io = canio_for(self._bus) if not python_faults else None
+            if io is not None:
+                self._native = NativeLoop(io, self._fmu, self.cfg, self._volts_per_code, self._resolution,
+                                          self._experiment_set)
+                self.cycle_in = "c"
+        except NativeBuildError as exc:
+            log.warning("plant: the cyclic path runs in Python (its C loop is not available: %s)", exc)
         if self.telemetry is None:
             helpers_off_loop_cpu(self.cfg, self.cfg.plant_cpu)
-            self.telemetry = RoleTelemetry(self.cfg, "plant")
+            self.telemetry = RoleTelemetry(self.cfg, "plant", loop_in_python=self._native is None)
             self.publish = self.telemetry.push
-        if self._realtime:
+            self.publish_rows = self.telemetry.push_rows
+        if self._realtime and self._native is None:
             warm_up(self.cfg)
         for node in self.nodes:
             self._send(cia.heartbeat_id(node.node_id), bytes([cia.BOOTUP]))
 
     def close(self) -> None:
+        if self._native is not None:
+            self._native.close()
         if self.telemetry is not None:
             self.telemetry.event("end", cycles=self.k, counts=self.counts)
             self.telemetry.close()
@@ -227,6 +252,8 @@ class Plant:
     # -- the loop ------------------------------------------------------------------------------
     def serve(self, timeout: float | None = None) -> None:
         """Handle frames until NMT stop after operation (if so configured), a stop request or timeout."""
+        if self._native is not None:
+            return self._serve_native(timeout)
         end = None if timeout is None else time.monotonic() + timeout
         bus = self._bus
         in_process = BusConfig(**self.cfg.bus).in_process
@@ -242,8 +269,6 @@ class Plant:
             idle = min(IDLE_S, period) if self._consumer_seen or self._watch else IDLE_S
             if backlog:
                 msg = backlog.popleft()
-            elif self._answer is not None and self._grid_s is not None:
-                msg = self._wait_answered(idle)
             elif anticipate and self._grid_s is not None:
                 # Realtime: sleep on a timer until just before the next SYNC is due on the grid,
                 # then poll for it. Not on the socket: a frame that comes meanwhile (the RPDO) waits
@@ -265,8 +290,8 @@ class Plant:
             if isinstance(msg, can.Message):
                 if anticipate and msg.arbitration_id == cia.SYNC:
                     while (queued := bus.recv(0.0)) is not None:
-                        backlog.append((queued.arbitration_id, queued.data, queued.timestamp, None))
-                msg = (msg.arbitration_id, msg.data, msg.timestamp, None)
+                        backlog.append((queued.arbitration_id, queued.data, queued.timestamp))
+                msg = (msg.arbitration_id, msg.data, msg.timestamp)
             if msg is not None:
                 if anticipate and msg[0] == cia.SYNC:
                     # a plant behind the grid answers only the newest SYNC: the master has given
@@ -285,17 +310,16 @@ class Plant:
             if self.exit_on_stop and self.was_operational and all(n.nmt_state == cia.STOPPED for n in self.nodes):
                 break
 
-    def on_frame(self, cob_id: int, data, timestamp: float, answered=None) -> None:
-        """A frame received at `timestamp`; `answered`: a SYNC's TPDOs already sent by the C
-        answer (SyncAnswer.answer())."""
+    def on_frame(self, cob_id: int, data, timestamp: float) -> None:
+        """A frame received at `timestamp`."""
         if self._watch and self._realtime:
             # the time the frame came, before what it brings: a SYNC later than its timeout is
             # one lost, even when the loop reads it at once
             self.check_timers(int(timestamp * 1e6))
         if cob_id == cia.SYNC:
-            self.on_sync(timestamp, data[0] if len(data) == 1 else None, answered)
+            self.on_sync(timestamp, data[0] if len(data) == 1 else None)
         elif cob_id in self.rpdo_ids:
-            self.on_rpdo(cob_id, data, timestamp)
+            self.on_rpdo(cob_id, data, timestamp, checked=self._native is not None)
         elif cob_id in self.sdo_rx:
             node = self.sdo_rx[cob_id]
             before = len(node.sdo.aborts)
@@ -352,8 +376,9 @@ class Plant:
                 self.detections.saw(err.what, self.k, node=node.node_id, for_us=err.info_us)
                 self.comm_error(node, err)
 
-    def on_rpdo(self, cob_id: int, data, timestamp: float | None = None) -> None:
-        """An RPDO, received at `timestamp` (realtime; None: at the last SYNC)."""
+    def on_rpdo(self, cob_id: int, data, timestamp: float | None = None, checked: bool = False) -> None:
+        """An RPDO, received at `timestamp` (realtime; None: at the last SYNC); `checked`: the
+        native loop took it in its window already (and its torque)."""
         try:
             axis, controlword, torque = self.profile.decode_rpdo(cob_id, data)
         except cs.FrameError as exc:
@@ -369,7 +394,7 @@ class Plant:
         if node.nmt_state != cia.OPERATIONAL:
             return
         now_us = int(timestamp * 1e6) if self._realtime and timestamp is not None else self._sync_us
-        outside = node.rpdo_window(now_us)
+        outside = None if checked else node.rpdo_window(now_us)
         if outside is not None:  # not processed: the torque of the last one stays in force
             self.counts["rpdo_outside_window"] += 1
             if outside.reason:
@@ -385,46 +410,71 @@ class Plant:
         if self._enabled:
             self._note_enabled()
 
-    def on_sync(self, timestamp: float, counter: int | None = None, answered=None) -> None:
-        """SYNC k: integrate the interval that just ended with the torque in force, latch the
-        position at this SYNC and send it, then apply the torque received since the last SYNC.
+    def on_sync(self, timestamp: float, counter: int | None = None) -> None:
+        """SYNC k, in the order of the cycle (as CANopenNode's CO_process_SYNC, _TPDO, _RPDO):
+        which cycle it opens, its time on the drive's clock, the FMU to that time, the latch and
+        the TPDOs, the torque received since the last SYNC into force, the step ahead, the row.
 
-        The SYNC's time on the drive's clock, in whole µs (0x1013's unit), is the latch time:
-        lockstep takes k Ts (virtual time), realtime the SYNC's receive timestamp (kernel
-        SO_TIMESTAMPNS on socketcan and hostbus). The FMU integrates exactly to it, so the
-        position sent is the position at the time the TPDO says. `answered`: the TPDOs went out
-        from the C answer (latch µs, enc_x, enc_y, read time, sent time), which latched as this
-        does; counted in `sync_answer_mismatch` where it did not. Its last item, where C also
-        stepped the FMU after the answer (sync_answer.CStep), replaces the FMU's steps here, and
-        is checked against them (`fmu_step_mismatch`)."""
-        t_read = time.time() if answered is None else answered[3]
+        The latch time is the SYNC's time on the drive's clock in whole µs (0x1013's unit):
+        lockstep takes k Ts (virtual time), realtime the SYNC's time stamp. The FMU integrates
+        exactly to it, so the position sent is the position at the time the TPDO says."""
+        t_read = time.time()
         overtaken, self._overtaken = self._overtaken, False
         live = [n for n in self.nodes if n.nmt_state == cia.OPERATIONAL]
         if not live:
             self.counts["syncs_ignored"] += 1
             return
-        k = self.k
-        if counter is not None and live[0].values.get((cia.SYNC_COUNTER_OVERFLOW_VALUE, 0), 0) > 1:
-            missed = cs.syncs_missed(k, counter)
-            if self._realtime and self._last_sync_ts is not None:
-                # the counter wraps every SYNC_COUNTER_OVERFLOW SYNCs (48 ms at 0.2 ms): a longer
-                # stall of the master shows in the time since the last SYNC only
-                gap = round((timestamp - self._last_sync_ts) / self.cfg.period) - 1
-                missed += cs.SYNC_COUNTER_OVERFLOW * max(0, round((gap - missed) / cs.SYNC_COUNTER_OVERFLOW))
-            if missed == cs.SYNC_COUNTER_OVERFLOW - 1 and k > 0:  # the last SYNC again (a duplicate)
-                self.counts["syncs_repeated"] += 1
-                self.detections.saw("sync_repeated", k, episode=False)
-                return
-            if missed:  # the counter says which cycle this SYNC opens
-                self.counts["syncs_missed"] += missed
-                self.detections.saw("sync_missed", k, episode=False, missed=missed)
-                k += missed
-        period = self.cfg.period
-        # the SYNC period seen here, from receive timestamps (kernel SO_TIMESTAMPNS on socketcan)
+        k = self._sync_cycle(live, timestamp, counter)
+        if k is None:
+            return
         sync_period = timestamp - self._last_sync_ts if self._last_sync_ts is not None else 0.0
         self._last_sync_ts = timestamp
-        if self.cfg.mode == "realtime":
-            grid = timestamp - k * period
+        latch_us, dt = self._sync_time(k, timestamp)
+        if self.faults:
+            self.faults.at_sync(self, k)
+        spec = self._fmu_to_sync(latch_us, dt)
+        self._latch(k, latch_us)
+        t_sent = None if overtaken else self._send_tpdos(k, latch_us)
+        if overtaken:  # no TPDO: a newer SYNC is queued (realtime, a plant behind the grid)
+            self.counts["syncs_overtaken"] += 1
+        if spec is not None and latch_us > spec[0]:  # the FMU exactly to this SYNC, the TPDO out
+            self._fmu.do_step((latch_us - spec[0]) * 1e-6)
+            self._outputs = self._fmu.read()
+            self._fmu_us = latch_us
+        late = self._rpdos_of_the_cycle(k, live)
+        torque, disturbance = self._into_force(k)
+        if self._realtime and not self.faults and self._grid_s is not None:
+            self._step_ahead(k + 1)
+        self._record(k, latch_us, torque, disturbance, sync_period, t_read - timestamp,
+                     None if t_sent is None else t_sent - timestamp, late)
+        self.k = k + 1
+
+    def _sync_cycle(self, live, timestamp: float, counter: int | None) -> int | None:
+        """The cycle a SYNC opens: by its counter where the drives count SYNCs (0x1019 > 1), the
+        next one otherwise; None for the last SYNC again (a duplicate)."""
+        k = self.k
+        if counter is None or live[0].values.get((cia.SYNC_COUNTER_OVERFLOW_VALUE, 0), 0) <= 1:
+            return k
+        missed = cs.syncs_missed(k, counter)
+        if self._realtime and self._last_sync_ts is not None:
+            # the counter wraps every SYNC_COUNTER_OVERFLOW SYNCs (48 ms at 0.2 ms): a longer
+            # stall of the master shows in the time since the last SYNC only
+            gap = round((timestamp - self._last_sync_ts) / self.cfg.period) - 1
+            missed += cs.SYNC_COUNTER_OVERFLOW * max(0, round((gap - missed) / cs.SYNC_COUNTER_OVERFLOW))
+        if missed == cs.SYNC_COUNTER_OVERFLOW - 1 and k > 0:
+            self.counts["syncs_repeated"] += 1
+            self.detections.saw("sync_repeated", k, episode=False)
+            return None
+        if missed:
+            self.counts["syncs_missed"] += missed
+            self.detections.saw("sync_missed", k, episode=False, missed=missed)
+        return k + missed
+
+    def _sync_time(self, k: int, timestamp: float) -> tuple[int, float]:
+        """(latch time [µs on the drive's clock], the interval since the last SYNC [s]); the
+        SYNC seen by the drives' monitors."""
+        if self._realtime:
+            grid = timestamp - k * self.cfg.period
             # creeps 0.01 µs per SYNC (50 ppm) toward the SYNCs: follows a wall clock slewed slower
             self._grid_s = grid if self._grid_s is None else min(self._grid_s + GRID_CREEP_S, grid)
             t_us = int(round(timestamp * 1e6))
@@ -439,23 +489,25 @@ class Plant:
             dt = (latch_us - self._latch_us) * 1e-6
         else:
             latch_us = k * self._period_us
-            dt = period  # lockstep: virtual time, the reference's step exactly
+            dt = self.cfg.period  # lockstep: virtual time, the reference's step exactly
         self._sync_us = now_us = int(timestamp * 1e6) if self._realtime else latch_us
         if self._watch and not self._realtime:  # lockstep: the deadlines at this SYNC's time
             self.check_timers(now_us)
         for node in self.nodes:
             node.saw_sync(now_us)
-        if self.faults:
-            self.faults.at_sync(self, k)
-        fmu = self._fmu
+        return latch_us, dt
+
+    def _fmu_to_sync(self, latch_us: int, dt: float):
+        """The outputs at the SYNC: carried on from the step ahead to its time (returns that
+        step, which the FMU still has to be brought from exactly), or the FMU stepped to it."""
         spec, self._spec = self._spec, None
-        stepped = None if answered is None else answered[5]
-        if self._stepped_from is not None:  # 1: the interval since the last SYNC
+        if self._stepped_from is not None:  # the interval since the last SYNC
             if spec is not None and latch_us - spec[0] > self._period_us:
                 spec = None  # ticks were skipped: the FMU steps on to this SYNC exactly, not carried on
             if spec is not None:  # stepped ahead to the grid's time of this SYNC: from there to it
                 self._outputs = self._extrapolated(spec, latch_us)
             else:
+                fmu = self._fmu
                 fmu.set_inputs(*self._inputs)
                 if not self._realtime:
                     fmu.do_step(dt)
@@ -465,31 +517,19 @@ class Plant:
                 self._outputs = fmu.read()
         self._stepped_from = latch_us
         self._latch_us = latch_us
-        self._latch(k, latch_us)  # 2: what the drives measured at this SYNC, sent at once
-        if overtaken:  # no TPDO: a newer SYNC is queued (realtime, a plant behind the grid)
-            self.counts["syncs_overtaken"] += 1
-            t_sent = None
-        elif answered is not None:
-            self.counts["syncs_answered_in_c"] += 1
-            t_sent = answered[4]
-            if answered[:3] != (latch_us, *self._enc):
-                self.counts["sync_answer_mismatch"] += 1
-                log.error("plant: cycle %d: the C answer latched %s, the plant %s", k, answered[:3], (latch_us, *self._enc))
-        else:
-            tpdo_node, frame, send = self._tpdo_node, self._tpdo_frames, self._bus.send
-            for cob_id, data in self.profile.encode_tpdo(self._statuswords(), *self._enc, cs.sync_counter(k), latch_us):
-                if tpdo_node[cob_id].nmt_state == cia.OPERATIONAL:
-                    send(frame(cob_id, data))
-            t_sent = time.time()
-        if spec is not None and latch_us > spec[0]:  # the FMU exactly to this SYNC, the TPDO out
-            if stepped is not None and stepped.exact is not None:
-                self._outputs = stepped.exact
-            else:
-                fmu.do_step((latch_us - spec[0]) * 1e-6)
-                self._outputs = fmu.read()
-            self._fmu_us = latch_us
-        enc_x, enc_y, x, y, vx, vy, fx, fy = self._outputs
-        late = False  # 3: the torque received since the last SYNC
+        return spec
+
+    def _send_tpdos(self, k: int, latch_us: int) -> float:
+        """What the drives measured at this SYNC, sent at once; returns when."""
+        tpdo_node, frame, send = self._tpdo_node, self._tpdo_frames, self._bus.send
+        for cob_id, data in self.profile.encode_tpdo(self._statuswords(), *self._enc, cs.sync_counter(k), latch_us):
+            if tpdo_node[cob_id].nmt_state == cia.OPERATIONAL:
+                send(frame(cob_id, data))
+        return time.time()
+
+    def _rpdos_of_the_cycle(self, k: int, live) -> bool:
+        """Whether an RPDO was missing this cycle (a node that got none since the last SYNC)."""
+        late = False
         for node in live:
             if node.cycles and not node.rpdo_fresh:
                 late = True
@@ -504,8 +544,13 @@ class Plant:
         else:
             self.detections.cleared("rpdo_missing")
         self._rpdo_seen.clear()
+        return late
+
+    def _into_force(self, k: int) -> tuple[tuple[int, int], tuple[float, float]]:
+        """The torque received since the last SYNC and the set's disturbance, in force from now:
+        ((torque codes), (d_x, d_y))."""
         tx, ty = self._applied_torque(0), self._applied_torque(1)
-        d_x, d_y = self._experiment_set.disturbance(k, period)
+        d_x, d_y = self._experiment_set.disturbance(k, self.cfg.period)
         if self.faults:
             tx, ty = self.faults.torque(k, 0, tx), self.faults.torque(k, 1, ty)
             d_x, d_y = self.faults.disturbance(k, d_x, d_y)
@@ -513,113 +558,147 @@ class Plant:
         for node in self.nodes:
             node.complete_quick_stop()
         self._note_enabled(k)
-        if self._realtime and not self.faults and self._grid_s is not None:
-            if stepped is not None:
-                self._took_step_ahead(stepped, k)
-            else:
-                self._step_ahead(k + 1)
-        n = self.n
+        return (tx, ty), (d_x, d_y)
+
+    def _record(self, k: int, latch_us: int, torque, disturbance, sync_period: float, read_s: float,
+                tpdo_s: float | None, late: bool) -> None:
+        enc_x, enc_y, x, y, vx, vy, fx, fy = self._outputs
         row = PlantRow(k=k, t=latch_us * 1e-6, enc_x=enc_x, enc_y=enc_y, x=x, y=y, vx=vx, vy=vy, force_x=fx,
-                       force_y=fy, d_x=d_x, d_y=d_y, torque_x=tx, torque_y=ty, sync_period_s=sync_period,
-                       sync_read_ns=int((t_read - timestamp) * 1e9), sync_to_tpdo_ns=-1 if t_sent is None else int((t_sent - timestamp) * 1e9),
-                       rpdo_late=late)
+                       force_y=fy, d_x=disturbance[0], d_y=disturbance[1], torque_x=torque[0], torque_y=torque[1],
+                       sync_period_s=sync_period, sync_read_ns=int(read_s * 1e9),
+                       sync_to_tpdo_ns=-1 if tpdo_s is None else int(tpdo_s * 1e9), rpdo_late=late)
         self.rows.append(row)
-        self.n = n + 1
+        self.n += 1
         if self.publish is not None:
             self.publish(row)
-        self.k = k + 1
 
-    def _wait_answered(self, idle: float) -> tuple | None:
-        """Realtime over hostbus: wait for the next frames in C, which answers the SYNC when it
-        comes if it may (sync_answer.py): the first frame (cob_id, data, receive time, the
-        SYNC's answer or None), or None; the others go to the backlog, as in the Python path."""
-        answer = self._answer
-        self._arm_answer()
-        now = time.time()
-        due = self._grid_s + self.k * self.cfg.period
-        # a plant that comes late polls on from where it is: blocked, it would pay a wake-up for
-        # the SYNC (35-140 µs here), come later still, and never catch up
-        frames = answer.wait(due - SYNC_LEAD_S, max(due, now) + SYNC_LATE_S, now + idle)
-        if not frames:
-            return None
-        at = answer.sync_at
-        if at >= 0 and self._armed_for is not None:  # the C answer disarms at every SYNC
-            self._armed_for = (None, *self._armed_for[1:])
-        self.counts["rpdos_held_in_c"] += max(at, 0)
-        reply = answer.answer() if answer.answered else None
-        items = [(c, d, t, reply if i == at else None) for i, (c, d, t) in enumerate(frames)]
-        self._backlog.extend(items[1:])
-        while answer.more and (queued := self._bus.recv(0.0)) is not None:
-            self._backlog.append((queued.arbitration_id, queued.data, queued.timestamp, None))
-        return items[0]
+    # -- the cyclic path in C (native.py) --------------------------------------------------------
+    def _serve_native(self, timeout: float | None) -> None:
+        """The loop in C answers the SYNCs; here the drives take what it hands over: the frames
+        that are not the cycle's, every SYNC's record, and the monitors' clocks."""
+        loop = self._native
+        end = None if timeout is None else time.monotonic() + timeout
+        log.info("plant: the cyclic path runs in C (plant_fmu/src/cycle.c) on %s", self._bus.channel_info)
+        self._push_nodes()
+        prio = max(1, self.cfg.rt_priority - 1) if self.cfg.rt_priority else None
+        loop.start(self._outputs, prio, self.cfg.plant_cpu, self._realtime)
+        try:
+            while not self.stop_requested:
+                loop.wait(NATIVE_DRAIN_S)
+                self._drain_native()
+                if loop.error is not None or not loop.running:
+                    break
+                now = time.monotonic()
+                if now >= self._heartbeat_due:
+                    self._heartbeats(now)
+                if self._consumer_seen:
+                    self._check_consumers(now)
+                if self._watch:
+                    self.check_timers(int(time.time() * 1e6) if self._realtime else self._sync_us)
+                self._push_nodes()
+                if end is not None and now > end:
+                    raise TimeoutError(f"plant: no end of run within {timeout} s")
+                if self.exit_on_stop and self.was_operational and all(n.nmt_state == cia.STOPPED for n in self.nodes):
+                    break
+        finally:
+            loop.stop()
+            self._drain_native()
+        if loop.error is not None:
+            raise loop.error
+        if loop.result < 0:
+            raise BusError(f"plant: {self._bus.channel_info}: the bus failed: {os.strerror(-loop.result)}")
 
-    def _arm_answer(self) -> None:
-        """Arm the C answer for SYNC self.k where the plant has stepped ahead to it and every
-        drive is operational, with its TPDOs as on_sync would encode them now and the RPDOs that
-        may wait for it: in full once a cycle, then again only where a frame changed a
-        statusword or a controlword in force."""
-        answer, spec = self._answer, self._spec
-        if spec is None or self._stepped_from is None or any(n.nmt_state != cia.OPERATIONAL for n in self.nodes):
-            answer.disarm()
-            self._armed_for = None
-            return
-        words = self._statuswords()
-        controlwords = tuple(d.controlword for n in self.nodes for d in n.cia402)
-        k = self.k
-        armed = self._armed_for
-        steps = answer.steps_fmu
-        if steps:  # every pass: an RPDO handled here since the last one set a target
-            (node_x, local_x), (node_y, local_y) = self.axis_node[0], self.axis_node[1]
-            answer.set_targets(node_x.target_torque[local_x], node_y.target_torque[local_y])
-        if armed is not None and armed == (k, words, controlwords):
-            return
-        if armed is None or armed[1] != words:
-            answer.set_frames(self.profile, self.profile.encode_tpdo(words, 0, 0))
-        if armed is None or armed[0] != k or armed[2] != controlwords:
-            answer.set_holds(self._holds(), self.nodes[0].last_sync_us)
-        if armed is None or armed[0] != k:
-            answer.set_peers()
-            counted = self.nodes[0].values.get((cia.SYNC_COUNTER_OVERFLOW_VALUE, 0), 0) > 1
-            check = None
-            if self._watch:
-                check = min((t for t in (n.next_check_us() for n in self.nodes) if t is not None), default=None)
-            echo = cs.sync_counter(k)
-            answer.arm(echo if counted else -1, echo, self._t0_us, self._latch_us, spec, check)
-        if steps and (armed is None or armed[0] != k or armed[1] != words):
-            # C steps the FMU only while every axis applies its torque (CST, Operation Enabled)
-            if all(w & cia.SW_DRIVE_FOLLOWS_COMMAND for w in words):
-                limits = [node.torque_limits(local) for node, local in (self.axis_node[0], self.axis_node[1])]
-                answer.arm_fmu(k, self._grid_s, self._experiment_set.disturbance(k, self.cfg.period),
-                               *zip(*limits))
-            else:
-                answer.disarm_fmu()
-        self._armed_for = (k, words, controlwords)
+    def _drain_native(self) -> None:
+        loop = self._native
+        for e in loop.events.read():
+            self._native_event(e)
+        rows = loop.rows.read()
+        if rows.size:
+            self._native_rows(rows)
+        counts = loop.counts()
+        for name in ("syncs_overtaken", "syncs_missed", "syncs_repeated", "syncs_ignored", "rpdo_outside_window"):
+            self.counts[name] = counts[name]
+        self.counts["records_lost"] = loop.rows.lost  # rows the ring had no room for (Python too far behind)
+        for i, node in enumerate(self.nodes):
+            sync_us, rpdo_us = loop.last_times_us(i)
+            if sync_us and sync_us != node.last_sync_us:
+                node.saw_sync(sync_us)
+                self._sync_us = sync_us
+            if rpdo_us and rpdo_us != node.rpdo_at:
+                node.saw_rpdo(rpdo_us)
+        if loop.fmu_status > 1:
+            self._fmu._check("the FMU's step in the native loop", loop.fmu_status)
 
-    def _holds(self) -> list[tuple]:
-        """The RPDOs the C answer may hold back for the SYNC: those of a node whose axes are all
-        in OPERATION ENABLED, while they repeat its controlwords in force (the cyclic case, where
-        cia402 takes no transition)."""
-        out = []
-        size = self.profile.rpdo_struct.size
-        for cob_id, (offsets, torques) in self.profile.rpdo_fields.items():
-            node = self.by_id.get(cob_id - cia.RPDO1_BASE)
-            if node is not None and all(d.state is State.OPERATION_ENABLED for d in node.cia402):
-                out.append((cob_id, size, offsets, tuple(d.controlword for d in node.cia402), node.window_us,
-                            torques, node.axes))
-        return out
+    def _native_event(self, e) -> None:
+        kind, k, can_id = int(e["kind"]), int(e["k"]), int(e["can_id"])
+        data = bytes(e["data"][:e["len"]])
+        if kind == EV_FRAME:
+            if can_id & 0xE0000000:  # extended, remote or error frames are no CANopen frame
+                self.counts["unknown_cob_id"] += 1
+                return
+            self.on_frame(can_id, data, int(e["stamp_ns"]) * 1e-9)
+        elif kind == EV_OUTSIDE_WINDOW:
+            node = self.by_id.get(can_id - cia.RPDO1_BASE) or self.nodes[0]
+            late = int(e["value"])
+            reason = f"RPDO {late} µs after its SYNC, outside the synchronous window 0x1007 = {node.window_us} µs"
+            self.detections.saw("rpdo_outside_window", k, node=node.node_id, after_sync_us=late)
+            log.warning("node %d: %s", node.node_id, reason)
+            self._emcy(node, cia.EMCY_SYNC_WINDOW, late)
+        elif kind == EV_RPDO_LENGTH:
+            self.counts["bad_length"] += 1
+            node = self.by_id.get(can_id - cia.RPDO1_BASE) or self.nodes[0]
+            log.warning("plant: RPDO1 COB-ID %#05x: expected %d data bytes, got %d", can_id,
+                        self.profile.rpdo_struct.size, len(data))
+            self._emcy(node, cia.EMCY_PDO_LENGTH)
+        elif kind == EV_SYNC_REPEATED:
+            self.detections.saw("sync_repeated", k, episode=False)
+        elif kind == EV_SYNCS_MISSED:
+            self.detections.saw("sync_missed", k, episode=False, missed=int(e["value"]))
+        elif kind == EV_FMU:
+            self._fmu._check("the FMU's step in the native loop", int(e["value"]))
+
+    def _native_rows(self, rows) -> None:
+        self.rows.extend(rows)
+        if self.publish_rows is not None:
+            self.publish_rows(rows)
+        late = rows["rpdo_late"] != 0
+        self.counts["late_rpdo"] += int(late.sum())
+        for i in np.flatnonzero(late | np.concatenate(([self._late_open], late[:-1]))):
+            if not late[i]:  # a cycle with its RPDO ends an episode of late ones
+                self.detections.cleared("rpdo_missing")
+                continue
+            k = int(rows["k"][i])
+            self.detections.saw("rpdo_missing", k)
+            if self.publish is not None and self._late_events < 100:  # the rest are in the samples
+                self._late_events += 1
+                self.telemetry.event("late", frame="RPDO", cycle=k)
+        self._late_open = bool(late[-1])
+        last = rows[-1]
+        self.k = int(last["k"]) + 1
+        self.n += int(rows.size)
+        self._outputs = self._native.outputs
+        self._latch(self.k - 1, int(round(float(last["t"]) * 1e6)))  # what an SDO read of 0x6064 sees
+        for node in self.nodes:
+            node.complete_quick_stop()
+        self._note_enabled(self.k - 1)
+
+    def _push_nodes(self) -> None:
+        """Tell the loop what the nodes are now, where that changed."""
+        stamped = any(n.stamped for n in self.nodes)
+        nodes = [node_config(n, self.profile, stamped) for n in self.nodes]
+        key = tuple(fields(n) for n in nodes)
+        if key != self._pushed:
+            self._native.set_nodes(nodes)
+            self._pushed = key
 
     # -- stepping ahead (realtime) ----------------------------------------------------------------
     def _step_ahead_to(self, k_next: int) -> tuple[int, int] | None:
         """(due µs, step µs) of the step ahead to the grid's time of SYNC k_next, the earliest it
-        can come, or None where none is to be taken: the plant is behind (the work would only be
-        added to its cycle), the next SYNC is queued already, or, answering in Python, its time
-        has passed (answering in C, a late SYNC is still answered at once from the step ahead);
-        that time is off by more than two periods (a step of the wall clock)."""
+        can come, or None where none is to be taken: the plant is behind (its time has passed:
+        the work would only be added to its cycle), or that time is off by more than two
+        periods (a step of the wall clock)."""
         due_s = self._grid_s + k_next * self.cfg.period
-        if self._answer is None:
-            if time.time() >= due_s:
-                return None
-        elif self._sync_queued():
+        if time.time() >= due_s:
             return None
         due_us = int(round(due_s * 1e6)) - self._t0_us
         h_us = due_us - self._fmu_us
@@ -637,25 +716,6 @@ class Plant:
         fmu.set_inputs(*self._inputs)
         fmu.do_step(h_us * 1e-6)
         self._spec = (due_us, fmu.read(), before, h_us)
-        self._fmu_us = due_us
-
-    def _took_step_ahead(self, stepped, k: int) -> None:
-        """The FMU as C stepped it after answering SYNC k (sync_answer.CStep): the step ahead,
-        checked against the one this plant would have taken, from the same grid, with the same
-        inputs; where C did not step ahead and this plant would, it does."""
-        want = self._step_ahead_to(k + 1)
-        got = None if stepped.ahead is None else (stepped.ahead[0], stepped.ahead[2])
-        if want != got or stepped.grid_s != self._grid_s or (got is not None and stepped.inputs != self._inputs):
-            self.counts["fmu_step_mismatch"] += 1
-            log.error("plant: cycle %d: C stepped the FMU ahead by %s from grid %r with inputs %s, the plant would by "
-                      "%s from %r with %s", k, got, stepped.grid_s, stepped.inputs, want, self._grid_s, self._inputs)
-        if stepped.ahead is None:
-            if want is not None:
-                self._step_ahead(k + 1)
-            return
-        self.counts["fmu_stepped_in_c"] += 1
-        due_us, out, h_us = stepped.ahead
-        self._spec = (due_us, out, self._outputs, h_us)
         self._fmu_us = due_us
 
     def _sync_queued(self) -> bool:
@@ -733,7 +793,8 @@ class Plant:
     def done_report(self) -> dict:
         """What the plant tells `hil run` at the end: counts, what it injected and detected, how
         its drives ended."""
-        return {"cycles": self.k, "counts": self.counts, "detections": self.detections.to_list(),
+        loop = {"cycle_in": self.cycle_in, "cpu_share": self._native.cpu_share if self._native else None}
+        return {"cycles": self.k, "counts": self.counts, "detections": self.detections.to_list(), "loop": loop,
                 "disabled_at": self.disabled_at, "injected": self.faults.injected,
                 "drive_states": self.drive_states(),
                 "bus_faults": self.bus_faults.stats() if self.bus_faults else [],

@@ -22,7 +22,9 @@ def _row(run, reasons, rms=1.0, mx=1.1, overrun_fraction=0.001):
             "rms_ratio": rms, "max_ratio": mx, "overruns": int(15000 * overrun_fraction),
             "overrun_fraction": overrun_fraction, "skipped_ticks": 0, "held": 10, "late_rpdo": 0,
             "longest_stall_ms": 0.5, "wake_p99_us": 10.0, "valid": not reasons, "invalid_reasons": reasons,
-            "plant_sync_to_tpdo_p50_us": 4.0, "tpdo_read_p50_us": 19.0}
+            "plant_sync_to_tpdo_p50_us": 9.0, "tpdo_read_p50_us": 19.0, "sync_to_rpdo_p50_us": 20.0,
+            "sync_to_rpdo_p99_us": 40.0, "cpu_share": {"controller": 0.2, "plant": 0.15},
+            "stopped": FAULT in reasons}
 
 
 def test_stalls_alone_are_told_from_a_run_that_did_not_keep_its_period():
@@ -41,12 +43,18 @@ def test_the_summary_counts_and_says_it():
                    "reference": {"settled_ec_rms_um": 0.93, "settled_ec_max_um": 2.25}, "runs": rows,
                    "cyclictest": {"p99_us": 24.0}, "wake": {"p99_us": 13.0}})
     s = r["summary"]
-    assert (s["invalid_runs"], s["invalid_by_stalls_only"]) == (3, 2)
-    assert s["holds"] == {"rms": True, "max": False, "no_invalid": False, "overruns": True, "wake_p99": True}
+    assert (s["invalid_runs"], s["invalid_by_stalls_only"], s["runs_stopped"]) == (3, 2, 1)
+    assert s["holds"] == {"rms": True, "max": False, "no_stop": False, "valid": False, "sync_to_rpdo": True,
+                          "plant_tpdo": True, "cpu": True, "overruns": True, "wake_p99": True}
     text = format_fidelity(r)
-    assert "| no run invalid | 3 invalid (2 by stalls of 2 ms or more alone) | NOT met |" in text
-    assert "| settled εcM ≤ 3.0× lockstep in all runs | 4 of 5 | NOT met |" in text
-    assert "| (the valid runs: settled εc,rms ≤ 1.5× and εcM ≤ 3.0× lockstep) | 1 of 2 | |" in text
+    assert ("| ≥ 90% of runs valid, or invalid by stalls alone | 4 of 5 (3 invalid, 2 by stalls of 2 ms or more "
+            "alone) | NOT met |") in text
+    assert "| the valid runs' settled εcM ≤ 2.0× lockstep | 1 of 2 | NOT met |" in text
+    assert "| no run ends in a stop | 1 stopped | NOT met |" in text
+    assert "| each loop ≤ 25% of its core | the most: 20.0 % | holds |" in text
+    slow = [dict(_row(1, []), sync_to_rpdo_p99_us=75.0, cpu_share={"controller": 0.3, "plant": 0.1})]
+    s = summarise({**r, "runs": slow})["summary"]
+    assert not s["holds"]["sync_to_rpdo"] and not s["holds"]["cpu"] and s["holds"]["plant_tpdo"]
 
 
 def _machine(stalls, max_us):
@@ -64,6 +72,7 @@ def test_the_machine_alone_is_measured_beside_the_runs():
     s = r["summary"]
     assert (s["machine_windows"], s["machine_windows_with_stall"]) == (2, 1)
     text = format_fidelity(r)
-    assert ("| no run invalid | 1 invalid (1 by stalls of 2 ms or more alone); cyclictest alone on CPUs 1 and 0, "
-            "3 s after each run, had a gap of 2 ms or more in 1 of 2 windows | NOT met |") in text
+    assert ("| ≥ 90% of runs valid, or invalid by stalls alone | 3 of 3 (1 invalid, 1 by stalls of 2 ms or more "
+            "alone); cyclictest alone on CPUs 1 and 0, 3 s after each run, had a gap of 2 ms or more in 1 of 2 "
+            "windows | holds |") in text
     assert "| 2, 4.75 |" in text and "| 0, 0.42 |" in text and "| cyclictest failed (exit 1) |" in text

@@ -305,6 +305,19 @@ class ClassicalProfile(_Profile):
         tx, ty = self.tpdo_cob_ids
         return {tx: (pos, None, *more), ty: (None, pos, *more)}
 
+    @functools.cached_property
+    def tpdo_statusword_offsets(self) -> dict[int, dict[int, int]]:
+        """{TPDO COB-ID: {gantry axis: offset of its statusword}} (the native loops read them)."""
+        off = _field_offsets(self.tpdo_entries)[(cia.STATUSWORD, 0)]
+        tx, ty = self.tpdo_cob_ids
+        return {tx: {0: off}, ty: {1: off}}
+
+    @functools.cached_property
+    def rpdo_axes(self) -> dict[int, tuple[int, ...]]:
+        """{RPDO COB-ID: the gantry axes of its fields, in rpdo_fields' order}."""
+        rx, ry = self.rpdo_cob_ids
+        return {rx: (0,), ry: (1,)}
+
     def decode_rpdo(self, cob_id: int, data) -> tuple[int, int, int]:
         """``(axis, controlword, target_torque)`` of one node's RPDO1."""
         axis = self._rpdo_axis.get(cob_id)
@@ -360,6 +373,15 @@ class FdProfile(_Profile):
         at = _field_offsets(self.tpdo_entries)
         return {self.tpdo_cob_ids[0]: (at[(cia.POSITION_ACTUAL_VALUE, 0)], at[(cia.POSITION_ACTUAL_VALUE, 1)],
                                        at.get((cia.HIGH_RESOLUTION_TIME_STAMP, 0)), at.get((cia.SYNC_COUNTER_ECHO, 0)))}
+
+    @functools.cached_property
+    def tpdo_statusword_offsets(self) -> dict[int, dict[int, int]]:
+        at = _field_offsets(self.tpdo_entries)
+        return {self.tpdo_cob_ids[0]: {0: at[(cia.STATUSWORD, 0)], 1: at[(cia.STATUSWORD, 1)]}}
+
+    @functools.cached_property
+    def rpdo_axes(self) -> dict[int, tuple[int, ...]]:
+        return {self.rpdo_cob_ids[0]: (0, 1)}
 
     def decode_rpdo(self, cob_id: int, data):
         if cob_id != self.rpdo_cob_ids[0]:

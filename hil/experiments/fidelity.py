@@ -25,11 +25,14 @@ from hil.rt.timing import run_cyclictest, wake_percentiles
 from hil.rt.verdict import ENDED, NO_SAMPLE, STALL, stall_budget_s
 
 CASE = {"controller": "dcarc", "contour": "circle", "set": 1, "duration": 3.0}
-# What must hold (the realtime issue): settled eps_c rms within 1.5x of lockstep in 9 of 10 runs,
-# settled eps_cM within 3x in all, no run invalid, overruns at most 0.5 % (median over the runs),
-# wake-lateness p99 within 1.5x of cyclictest's p99.
-TARGETS = {"rms_ratio": 1.5, "rms_share": 0.9, "max_ratio": 3.0, "overrun_fraction": 0.005,
-           "wake_p99_ratio": 1.5}
+# What must hold (docs/realtime.md): settled eps_c rms within 1.2x of lockstep in 9 of 10 runs, the
+# valid runs' settled eps_cM within 2x, no run ending in a stop, 9 of 10 valid or invalid by host
+# stalls alone, overruns at most 0.5 % (median over the runs), the controller's SYNC->RPDO within
+# 30 us at p50 and 60 us at p99 and the plant's SYNC->TPDO within 10 us at p50 in every run,
+# wake-lateness p99 within 1.5x of cyclictest's p99, each loop within 25 % of its core.
+TARGETS = {"rms_ratio": 1.2, "rms_share": 0.9, "max_ratio": 2.0, "valid_share": 0.9, "overrun_fraction": 0.005,
+           "sync_to_rpdo_p50_us": 30.0, "sync_to_rpdo_p99_us": 60.0, "plant_sync_to_tpdo_p50_us": 10.0,
+           "wake_p99_ratio": 1.5, "cpu_share": 0.25}
 
 
 # the verdict's reasons (hil.rt.verdict) that a stall of 2 ms or more gives: of the loop, of its
@@ -106,6 +109,11 @@ def fidelity(out: Path, runs: int = 10, bus: BusConfig | None = None, pipeline: 
                      "late_rpdo": timing.get("late_rpdo"), "longest_stall_ms": 1e3 * timing.get("longest_stall_s", 0.0),
                      "wake_p99_us": timing.get("wake_p99_us"), "valid": bool(timing.get("valid")) and error is None,
                      "plant_sync_to_tpdo_p50_us": timing.get("plant_sync_to_tpdo_p50_us"),
+                     "sync_to_rpdo_p50_us": timing.get("sync_to_rpdo_p50_us"),
+                     "sync_to_rpdo_p99_us": timing.get("sync_to_rpdo_p99_us"),
+                     "cpu_share": {role: (loop or {}).get("cpu_share")
+                                   for role, loop in (idx.get("loops") or {}).items()},
+                     "stopped": idx.get("outcome") in ("fault", "envelope"),
                      "tpdo_read_p50_us": timing.get("tpdo_read_p50_us"),
                      "invalid_reasons": timing.get("invalid_reasons", []) + ([error] if error else [])})
         try:
@@ -138,15 +146,29 @@ def summarise(r: dict) -> dict:
         "machine_windows": sum(1 for x in rows if "stalls" in x.get("machine", {})),
         "machine_windows_with_stall": sum(1 for x in rows if x.get("machine", {}).get("stalls", 0) > 0),
         "median_overrun_fraction": float(np.median([x["overrun_fraction"] for x in rows])) if rows else None,
+        "runs_stopped": sum(1 for x in rows if x.get("stopped")),
+        "valid_or_stalls": sum(1 for x in rows if x["valid"] or stalls_only(x["invalid_reasons"])),
+        "valid_runs_within_max": sum(1 for x in rows if x["valid"] and x["max_ratio"] <= TARGETS["max_ratio"]),
+        "runs_sync_to_rpdo": sum(1 for x in rows if (x.get("sync_to_rpdo_p50_us") or 1e9) <= TARGETS["sync_to_rpdo_p50_us"]
+                                 and (x.get("sync_to_rpdo_p99_us") or 1e9) <= TARGETS["sync_to_rpdo_p99_us"]),
+        "runs_plant_tpdo": sum(1 for x in rows if (x.get("plant_sync_to_tpdo_p50_us") or 1e9)
+                               <= TARGETS["plant_sync_to_tpdo_p50_us"]),
+        "max_cpu_share": max((v for x in rows for v in (x.get("cpu_share") or {}).values() if v is not None),
+                             default=None),
         "wake_p99_us": ours_p99, "cyclictest_p99_us": cyc_p99,
         "wake_p99_ratio": ours_p99 / cyc_p99 if ours_p99 is not None and cyc_p99 else None,
         "runs": n, "targets": TARGETS,
     }
     s = r["summary"]
+    valid = n - s["invalid_runs"]
     s["holds"] = {
         "rms": s["runs_within_rms_ratio"] >= TARGETS["rms_share"] * n,
-        "max": s["runs_within_max_ratio"] == n,
-        "no_invalid": s["invalid_runs"] == 0,
+        "max": s["valid_runs_within_max"] == valid,
+        "no_stop": s["runs_stopped"] == 0,
+        "valid": s["valid_or_stalls"] >= TARGETS["valid_share"] * n,
+        "sync_to_rpdo": s["runs_sync_to_rpdo"] == n,
+        "plant_tpdo": s["runs_plant_tpdo"] == n,
+        "cpu": s["max_cpu_share"] is not None and s["max_cpu_share"] <= TARGETS["cpu_share"],
         "overruns": s["median_overrun_fraction"] is not None and s["median_overrun_fraction"] <= TARGETS["overrun_fraction"],
         "wake_p99": s["wake_p99_ratio"] is not None and s["wake_p99_ratio"] <= TARGETS["wake_p99_ratio"],
     }
@@ -161,6 +183,11 @@ def _machine_cell(m: dict) -> str:
     if "stalls" not in m:
         return m.get("error", "–")
     return f"{m['stalls']}, {m['max_us'] / 1e3:.2f}"
+
+
+def _cpu_cell(x: dict) -> str:
+    cpu = x.get("cpu_share") or {}
+    return "/".join(_f(100 * v, "{:.0f} %") if v is not None else "–" for v in (cpu.get("controller"), cpu.get("plant")))
 
 
 def _machine_words(r: dict) -> str:
@@ -179,16 +206,17 @@ def format_fidelity(r: dict) -> str:
              f"lockstep reference of the same delay model: settled εc,rms {ref['settled_ec_rms_um']:.2f} µm, "
              f"εcM {ref['settled_ec_max_um']:.2f} µm.", "",
              "| run | bus | verdict | settled εc,rms [µm] | ÷ lockstep | settled εcM [µm] | ÷ lockstep | overruns "
-             "| skipped | held | late RPDO | longest stall [ms] | wake p99 [µs] | plant SYNC→TPDO p50 [µs] "
-             f"| SYNC→TPDO read p50 [µs] | machine alone after: gaps ≥ {stall_budget_s(r['period_s']) * 1e3:g} ms, "
-             "max [ms] |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| skipped | held | late RPDO | longest stall [ms] | wake p99 [µs] | SYNC→RPDO p50/p99 [µs] "
+             "| plant SYNC→TPDO p50 [µs] | CPU controller/plant | machine alone after: gaps ≥ "
+             f"{stall_budget_s(r['period_s']) * 1e3:g} ms, max [ms] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for x in r["runs"]:
         verdict = "valid" if x["valid"] else "INVALID: " + "; ".join(x["invalid_reasons"])
         lines.append(f"| {x['run']} | {x['bus']} | {verdict} | {_f(x['settled_ec_rms_um'])} | {_f(x['rms_ratio'])} "
                      f"| {_f(x['settled_ec_max_um'])} | {_f(x['max_ratio'])} | {x['overruns']} | {x['skipped_ticks']} "
                      f"| {x['held']} | {x['late_rpdo']} | {_f(x['longest_stall_ms'])} | {_f(x['wake_p99_us'], '{:.1f}')} "
-                     f"| {_f(x.get('plant_sync_to_tpdo_p50_us'), '{:.1f}')} | {_f(x.get('tpdo_read_p50_us'), '{:.1f}')} "
+                     f"| {_f(x.get('sync_to_rpdo_p50_us'), '{:.1f}')}/{_f(x.get('sync_to_rpdo_p99_us'), '{:.1f}')} "
+                     f"| {_f(x.get('plant_sync_to_tpdo_p50_us'), '{:.1f}')} | {_cpu_cell(x)} "
                      f"| {_machine_cell(x.get('machine', {}))} |")
     s = r["summary"]
     t = s["targets"]
@@ -197,12 +225,18 @@ def format_fidelity(r: dict) -> str:
     lines += ["", "| what must hold | here | |", "|---|---|---|",
               f"| settled εc,rms ≤ {t['rms_ratio']}× lockstep in ≥ {t['rms_share']:.0%} of runs | "
               f"{s['runs_within_rms_ratio']} of {s['runs']} | {ok[s['holds']['rms']]} |",
-              f"| settled εcM ≤ {t['max_ratio']}× lockstep in all runs | {s['runs_within_max_ratio']} of {s['runs']} "
-              f"| {ok[s['holds']['max']]} |",
-              f"| no run invalid | {s['invalid_runs']} invalid ({s['invalid_by_stalls_only']} by stalls of 2 ms or more "
-              f"alone){_machine_words(r)} | {ok[s['holds']['no_invalid']]} |",
-              f"| (the valid runs: settled εc,rms ≤ {t['rms_ratio']}× and εcM ≤ {t['max_ratio']}× lockstep) | "
-              f"{s['valid_runs_within_both']} of {s['runs'] - s['invalid_runs']} | |",
+              f"| the valid runs' settled εcM ≤ {t['max_ratio']}× lockstep | {s['valid_runs_within_max']} of "
+              f"{s['runs'] - s['invalid_runs']} | {ok[s['holds']['max']]} |",
+              f"| no run ends in a stop | {s['runs_stopped']} stopped | {ok[s['holds']['no_stop']]} |",
+              f"| ≥ {t['valid_share']:.0%} of runs valid, or invalid by stalls alone | {s['valid_or_stalls']} of {s['runs']} "
+              f"({s['invalid_runs']} invalid, {s['invalid_by_stalls_only']} by stalls of 2 ms or more alone)"
+              f"{_machine_words(r)} | {ok[s['holds']['valid']]} |",
+              f"| SYNC→RPDO ≤ {t['sync_to_rpdo_p50_us']:g} µs p50 and ≤ {t['sync_to_rpdo_p99_us']:g} µs p99 in every run | "
+              f"{s['runs_sync_to_rpdo']} of {s['runs']} | {ok[s['holds']['sync_to_rpdo']]} |",
+              f"| plant SYNC→TPDO ≤ {t['plant_sync_to_tpdo_p50_us']:g} µs p50 in every run | {s['runs_plant_tpdo']} of "
+              f"{s['runs']} | {ok[s['holds']['plant_tpdo']]} |",
+              f"| each loop ≤ {t['cpu_share']:.0%} of its core | the most: {_f(100 * (s['max_cpu_share'] or 0), '{:.1f}')} % "
+              f"| {ok[s['holds']['cpu']]} |",
               f"| overruns ≤ {100 * t['overrun_fraction']:.1f} % (median) | {_f(100 * (s['median_overrun_fraction'] or 0), '{:.3f}')} % "
               f"| {ok[s['holds']['overruns']]} |",
               f"| wake p99 ≤ {t['wake_p99_ratio']}× cyclictest's | ours {_f(s['wake_p99_us'], '{:.1f}')} µs, cyclictest "

@@ -402,7 +402,9 @@ def _collect(cfg: RunConfig, out: Path, busload, outcome: str = "completed", don
     indexes["stop"] = ({"cycle": c_done["stop_cycle"], "reason": c_done.get("reason")}
                        if c_done.get("stop_cycle") is not None else None)
     indexes["drives_end"] = p_done.get("drive_states")
-    indexes["plant_counts"] = p_done.get("counts")  # the drives' simulator's counters (SYNCs missed, answered in C, ...)
+    indexes["plant_counts"] = p_done.get("counts")  # the drives' simulator's counters (SYNCs missed, overtaken, ...)
+    # where each role's cycle ran (C or Python) and, in C, its thread's share of its core
+    indexes["loops"] = {"controller": c_done.get("loop"), "plant": p_done.get("loop")}
     if cfg.faults or lost:
         indexes["faults"] = fault_record(cfg, done or {}, outcome, lost or [], noticed or [])
     tmp = out / "indexes.json.tmp"

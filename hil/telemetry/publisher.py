@@ -109,6 +109,25 @@ class Publisher:
             i = 0
         self._i = i
 
+    def push_rows(self, rows: np.ndarray) -> None:
+        """A block of rows at once (records a loop in C handed over), as many push() calls."""
+        j, n = 0, rows.size
+        names = rows.dtype.names
+        while j < n:
+            i = self._i
+            m = min(self.batch - i, n - j)
+            dst = self._buf[i:i + m]
+            dst["seq"] = np.arange(self._seq, self._seq + m)
+            for name in names:
+                dst[name] = rows[name][j:j + m]
+            self._seq += m
+            j += m
+            i += m
+            if i == self.batch:
+                self._handoff(self._buf, i)
+                i = 0
+            self._i = i
+
     def _handoff(self, buf: np.ndarray, n: int) -> None:
         self._i = 0
         try:
@@ -260,7 +279,7 @@ class RoleTelemetry:
     """A role's telemetry publisher, or a stand-in that does nothing when the run has none. With
     credentials (hil.telemetry.auth) the role logs in to the hub as its own user."""
 
-    def __init__(self, cfg, role: str):
+    def __init__(self, cfg, role: str, loop_in_python: bool = True):
         self.pub = None
         self._session = None
         if cfg.telemetry_connect and cfg.run_id:
@@ -275,7 +294,7 @@ class RoleTelemetry:
             # holds its process's GIL, stall its own loop (below it: a priority inversion through
             # the GIL). Only Python threads take the GIL: zenoh's own threads keep their priority.
             prio = cpu = None
-            if cfg.mode == "realtime" and cfg.rt_priority:
+            if cfg.mode == "realtime" and cfg.rt_priority and loop_in_python:
                 loop_prio = cfg.rt_priority if role == "controller" else max(1, cfg.rt_priority - 1)
                 prio = max(1, loop_prio - 1)
                 cpu = cfg.controller_cpu if role == "controller" else cfg.plant_cpu
@@ -287,6 +306,11 @@ class RoleTelemetry:
     def push(self):
         """The hot-path push, or None: callers test it once, outside their loop."""
         return self.pub.push if self.pub is not None else None
+
+    @property
+    def push_rows(self):
+        """Publisher.push_rows, or None."""
+        return self.pub.push_rows if self.pub is not None else None
 
     def event(self, kind: str, **fields) -> None:
         if self.pub is not None:

@@ -78,7 +78,10 @@ def test_full_sequence_over_vcan_equals_the_reference(tmp_path, reference):
         np.testing.assert_array_equal(got[field], reference[field], err_msg=field)
     # candump's capture, decoded by python-can's log reader and our codec, is what the loop carried
     rows, other = decode_capture(log, "fd")
-    assert rows.size == CYCLES + 1  # the shutdown adds one SYNC
+    # the end of the run adds SYNCs: Shutdown goes out after each until the drive confirms it, and
+    # the last TPDO shows it (no longer OPERATION ENABLED)
+    assert rows.size > CYCLES
+    assert rows["statusword_x"][-1] & 0x6F != 0x27 and rows["statusword_y"][-1] & 0x6F != 0x27
     for field in ("enc_x", "enc_y", "cmd_x", "cmd_y"):
         np.testing.assert_array_equal(rows[field][:CYCLES], got[field], err_msg=field)
     assert other["sdo"] > 40  # the SDO configuration of the boot
