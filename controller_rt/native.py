@@ -14,6 +14,7 @@ from __future__ import annotations
 import ctypes
 import enum
 import logging
+import os
 import threading
 import time
 from pathlib import Path
@@ -32,6 +33,7 @@ from .core import ControllerCore
 from .cyclic import COMMUNICATION_LOSS, START_TPDO_WAIT_S, CyclicError, EnvelopeStop
 from .envelope import Limits, describe, limits_tuple
 from .laws.compiled import compile_law
+from .master import state_of
 
 log = logging.getLogger("hil.controller")
 
@@ -113,13 +115,6 @@ def _load():
         raise native.NativeBuildError(f"{SOURCES[0]}: a row of {lib.ctl_row_size()} bytes, {CONTROLLER_DTYPE.itemsize} "
                                       "expected")
     return lib
-
-
-def state_name(statusword: int) -> str:
-    """The CiA 402 state a statusword shows."""
-    from .master import state_of
-
-    return state_of(statusword)
 
 
 class NativeMaster:
@@ -329,7 +324,7 @@ class NativeMaster:
             emcy = getattr(self, "last_emcy", None)
             with_emcy = f", EMCY 0x{emcy[1]:04X} from node {emcy[0]}" if emcy else ""
             self.detections.saw("drive_fault" if reason is Stop.FAULT else "drive_state", k, statusword=word)
-            what = "reports FAULT" if reason is Stop.FAULT else f"left OPERATION ENABLED: {state_name(word)}"
+            what = "reports FAULT" if reason is Stop.FAULT else f"left OPERATION ENABLED: {state_of(word)}"
             raise CyclicError(k, f"node {c.stop_node} axis {'xy'[c.stop_axis]} {what} (statusword 0x{word:04X}"
                                  f"{with_emcy}){quick}")
         if reason is Stop.NMT:
@@ -339,7 +334,7 @@ class NativeMaster:
             raise CyclicError(k, f"node {c.stop_node} {what}{quick}")
         if reason is Stop.NAN:
             raise CyclicError(k, f"the law's command is NaN{quick}")
-        raise CyclicError(k, f"the bus failed: {__import__('os').strerror(int(c.stop_value))}")
+        raise CyclicError(k, f"the bus failed: {os.strerror(int(c.stop_value))}")
 
     def record(self) -> np.ndarray:
         return self.rows.rows()

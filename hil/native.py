@@ -32,10 +32,47 @@ class NativeBuildError(HilError):
     """A C library of the bench cannot be built or loaded (no compiler, a compile error)."""
 
 
-def cache_dir() -> Path:
-    """Where compiled libraries are kept: $HIL_CACHE_DIR/native, else ~/.cache/hil-bench/native."""
+def cache_root() -> Path:
+    """The bench's cache of what it compiles: $HIL_CACHE_DIR, else ~/.cache/hil-bench."""
     env = os.environ.get("HIL_CACHE_DIR")
-    return (Path(env) if env else Path.home() / ".cache" / "hil-bench") / "native"
+    return Path(env) if env else Path.home() / ".cache" / "hil-bench"
+
+
+def cache_dir() -> Path:
+    """Where the C libraries are kept: <cache_root>/native."""
+    return cache_root() / "native"
+
+
+def writable(directory: Path, prefix: str) -> Path:
+    """`directory`, or where it cannot be written (a test VM's read-only view of this machine), a
+    private temporary directory for this process."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        if os.access(directory, os.W_OK):
+            return directory
+    except OSError:
+        pass
+    return Path(tempfile.mkdtemp(prefix=prefix))
+
+
+def link(path: Path, inputs: list[Path], what: str) -> None:
+    """Compile and link `inputs` (C sources, object files) into the shared library `path`, written
+    in one step (a reader never sees half of it); NativeBuildError naming `what` if it cannot be."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        raise NativeBuildError(f"{what}: no C compiler (cc, gcc) on PATH to build {inputs[0].name}; "
+                               "install gcc (Debian: apt-get install gcc libc6-dev)")
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
+    os.close(fd)
+    try:
+        args = [cc, *CFLAGS, *(f"-I{i}" for i in INCLUDE), "-o", tmp, *map(str, inputs), "-lm"]
+        done = subprocess.run(args, capture_output=True, text=True, timeout=300)
+        if done.returncode != 0:
+            raise NativeBuildError(f"{what}: {inputs[0]} did not build: {done.stderr.strip()[-800:]}")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def library_path(name: str, sources: list[Path]) -> Path:
@@ -53,27 +90,8 @@ def build(name: str, sources: list[Path]) -> Path:
     path = library_path(name, sources)
     if path.exists():
         return path
-    cc = shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        raise NativeBuildError(f"{name}: no C compiler (cc, gcc) on PATH to build {sources[0].name}; "
-                               "install gcc (Debian: apt-get install gcc libc6-dev)")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if not os.access(path.parent, os.W_OK):
-            raise PermissionError(path.parent)
-    except OSError:  # a read-only cache (a test VM's view of this machine): build for this process
-        path = Path(tempfile.mkdtemp(prefix="hil-native-")) / path.name
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
-    os.close(fd)
-    try:
-        args = [cc, *CFLAGS, *(f"-I{i}" for i in INCLUDE), "-o", tmp, *map(str, sources), "-lm"]
-        done = subprocess.run(args, capture_output=True, text=True, timeout=300)
-        if done.returncode != 0:
-            raise NativeBuildError(f"{sources[0]} did not compile: {done.stderr.strip()[-800:]}")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    path = writable(path.parent, "hil-native-") / path.name
+    link(path, sources, name)
     return path
 
 

@@ -182,7 +182,7 @@ class NativeLoop:
         return int(self._p.fmu_status)
 
 
-def node_config(node, profile, stamped: bool) -> _Node:
+def node_config(node, profile) -> _Node:
     """What the loop must know of a DriveNode now."""
     n = _Node()
     n.operational = int(node.nmt_state == cia.OPERATIONAL)

@@ -684,8 +684,7 @@ class Plant:
 
     def _push_nodes(self) -> None:
         """Tell the loop what the nodes are now, where that changed."""
-        stamped = any(n.stamped for n in self.nodes)
-        nodes = [node_config(n, self.profile, stamped) for n in self.nodes]
+        nodes = [node_config(n, self.profile) for n in self.nodes]
         key = tuple(fields(n) for n in nodes)
         if key != self._pushed:
             self._native.set_nodes(nodes)

@@ -27,18 +27,16 @@ import hashlib
 import importlib.metadata
 import importlib.util
 import inspect
-import math
 import os
 import platform
 import shutil
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from hil import jit
+from hil import jit, native
 from hil.errors import ConfigError
 
 from . import Law
@@ -190,20 +188,8 @@ def source(law: Law) -> str:
 
 
 def cache_dir() -> Path:
-    env = os.environ.get("HIL_CACHE_DIR")
-    return (Path(env) if env else Path.home() / ".cache" / "hil-bench") / "laws"
-
-
-def _writable(directory: Path) -> Path:
-    """`directory`, or where it cannot be written (a test VM's read-only view of this machine), a
-    private directory for this process."""
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-        if os.access(directory, os.W_OK):
-            return directory
-    except OSError:
-        pass
-    return Path(tempfile.mkdtemp(prefix="hil-laws-"))
+    """Where the compiled laws are kept: <the bench's cache>/laws."""
+    return native.cache_root() / "laws"
 
 
 # What numba's code may refer to on paths the cycle never takes (an exception's report): defined
@@ -246,15 +232,7 @@ def _build(law: Law, text: str, so: Path) -> None:
                                                reloc="pic", codemodel="default", opt=3)
         (work / "cycle.o").write_bytes(machine.emit_object(ir))
         (work / "stubs.c").write_text(_STUBS % module.cycle.native_name)
-        cc = shutil.which("cc") or shutil.which("gcc")
-        if cc is None:
-            raise ConfigError(f"law {law.name!r}: no C compiler (cc, gcc) to link its compiled cycle")
-        tmp = so.with_suffix(f".{os.getpid()}.tmp")
-        done = subprocess.run([cc, "-shared", "-fPIC", "-o", str(tmp), str(work / "cycle.o"), str(work / "stubs.c"),
-                               "-lm"], capture_output=True, text=True, timeout=120)
-        if done.returncode != 0:
-            raise ConfigError(f"law {law.name!r}: linking its compiled cycle failed: {done.stderr.strip()[-500:]}")
-        tmp.replace(so)
+        native.link(so, [work / "cycle.o", work / "stubs.c"], f"law {law.name!r}")
         (so.with_suffix(".py")).write_text(text)  # what it was built from, for a reader
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -270,7 +248,7 @@ class CompiledLaw:
         name = f"hil_cycle_{law.name}_{digest}"
         so = cache_dir() / f"{name}.so"
         if not so.exists():
-            so = _writable(cache_dir()) / f"{name}.so"
+            so = native.writable(cache_dir(), "hil-laws-") / f"{name}.so"
             if not so.exists():
                 _build(law, text, so)
         self._lib = ctypes.CDLL(str(so), mode=os.RTLD_LAZY)
@@ -304,4 +282,4 @@ def compile_law(law: Law) -> CompiledLaw:
     return _compiled[key]
 
 
-__all__ = ["CompiledLaw", "compile_law", "OUT", "OUT_FIELDS", "source", "math"]
+__all__ = ["CompiledLaw", "compile_law", "OUT", "OUT_FIELDS", "source"]

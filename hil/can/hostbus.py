@@ -302,29 +302,23 @@ class HostBus(BusABC):
     def malformed(self) -> int:
         return self._counts()[1]
 
-    @property
-    def send_dropped(self) -> collections.Counter:
-        """{peer socket file: frames this sender could not deliver to it}."""
-        out: collections.Counter[str] = collections.Counter()
-        if self._closed:
-            return out
-        names = ctypes.create_string_buffer(NAME_SIZE * 64)
-        lost = (ctypes.c_uint64 * 64)()
-        n = self._lib.hb_peers(self._handle, names, lost, 64)
-        for i in range(min(n, 64)):
-            name = names.raw[i * NAME_SIZE:(i + 1) * NAME_SIZE].split(b"\0", 1)[0].decode()
-            if lost[i]:
-                out[name] = lost[i]
-        return out
-
-    def peers(self) -> list[str]:
-        """The socket files of the channel's other members a send goes to now."""
+    def _peer_table(self) -> list[tuple[str, int]]:
+        """(socket file, frames lost for it) of each other member a send goes to now."""
         if self._closed:
             return []
         names = ctypes.create_string_buffer(NAME_SIZE * 64)
         lost = (ctypes.c_uint64 * 64)()
-        n = self._lib.hb_peers(self._handle, names, lost, 64)
-        return [names.raw[i * NAME_SIZE:(i + 1) * NAME_SIZE].split(b"\0", 1)[0].decode() for i in range(min(n, 64))]
+        n = min(self._lib.hb_peers(self._handle, names, lost, 64), 64)
+        return [(names.raw[i * NAME_SIZE:(i + 1) * NAME_SIZE].split(b"\0", 1)[0].decode(), lost[i]) for i in range(n)]
+
+    @property
+    def send_dropped(self) -> collections.Counter:
+        """{peer socket file: frames this sender could not deliver to it}."""
+        return collections.Counter({name: lost for name, lost in self._peer_table() if lost})
+
+    def peers(self) -> list[str]:
+        """The socket files of the channel's other members a send goes to now."""
+        return [name for name, _ in self._peer_table()]
 
     @property
     def handle(self) -> int:
