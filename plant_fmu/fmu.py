@@ -11,6 +11,7 @@ import collections
 import contextlib
 import ctypes
 import shutil
+import threading
 from pathlib import Path
 
 from hil.errors import FMUError
@@ -20,6 +21,12 @@ __all__ = ["OPTIONAL_OUTPUTS", "REQUIRED_INPUTS", "REQUIRED_OUTPUTS", "FMUError"
 REQUIRED_INPUTS = ("u_x", "u_y", "d_x", "d_y")
 REQUIRED_OUTPUTS = ("enc_x", "enc_y", "x", "y", "vx", "vy")
 OPTIONAL_OUTPUTS = ("force_x", "force_y")
+
+# fmpy's slave constructor (fmpy.fmi1._FMU.__init__) changes the process's working directory to the
+# FMU's binaries folder around dlopen, and back to what it read before: two threads in it at once
+# can leave the process in another instance's folder, which that instance's close() then deletes
+# (os.getcwd() raises FileNotFoundError in every thread from then on). One constructor at a time.
+_CHDIR_IN_FMPY = threading.Lock()
 
 _REAL_TYPES = {"Real", "Float64"}
 _INT_TYPES = {"Integer", "Int32"}
@@ -173,9 +180,10 @@ class GantryFMU:
         )
         from fmpy.logging import addLoggerProxy
 
-        fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzipdir,
-                        modelIdentifier=md.coSimulation.modelIdentifier,
-                        instanceName=instance_name)
+        with _CHDIR_IN_FMPY:
+            fmu = FMU2Slave(guid=md.guid, unzipDirectory=self._unzipdir,
+                            modelIdentifier=md.coSimulation.modelIdentifier,
+                            instanceName=instance_name)
         self._fmu = fmu
         cb = fmi2CallbackFunctions()
         cb.logger = fmi2CallbackLoggerTYPE(self._logger2)
@@ -195,9 +203,10 @@ class GantryFMU:
     def _instantiate3(self, md, instance_name):
         from fmpy.fmi3 import FMU3Slave
 
-        fmu = FMU3Slave(guid=md.guid, unzipDirectory=self._unzipdir,
-                        modelIdentifier=md.coSimulation.modelIdentifier,
-                        instanceName=instance_name)
+        with _CHDIR_IN_FMPY:
+            fmu = FMU3Slave(guid=md.guid, unzipDirectory=self._unzipdir,
+                            modelIdentifier=md.coSimulation.modelIdentifier,
+                            instanceName=instance_name)
         self._fmu = fmu
         try:
             fmu.instantiate(logMessage=self._logger3)

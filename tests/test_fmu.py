@@ -419,3 +419,37 @@ def test_cli_build(tmp_path, capsys):
     assert out == [str(tmp_path.resolve() / "gantry_plant_fmi3.fmu")]
     with GantryFMU(out[0]) as g:
         assert g.fmi_version == "3.0"
+
+
+@pytest.mark.parametrize("v", VERSIONS)
+def test_instances_made_in_threads_leave_the_working_directory_alone(fmus, v, tmp_path, monkeypatch):
+    """fmpy's constructor changes the working directory around dlopen: made by four threads at
+    once (as `hil faults matrix`'s workers do), with a thread switch at nearly every bytecode, and
+    closed (which deletes each instance's folder), they leave the process where it was. Without
+    GantryFMU's lock around that constructor this ends in another instance's deleted folder."""
+    import os
+    import sys
+    import threading
+
+    monkeypatch.chdir(tmp_path)
+    errors: list[str] = []
+
+    def make_and_close():
+        for _ in range(10):
+            try:
+                GantryFMU(fmus[v]).close()
+            except Exception as exc:  # the test reports them all
+                errors.append(repr(exc))
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        threads = [threading.Thread(target=make_and_close) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+    finally:
+        sys.setswitchinterval(interval)
+    assert errors == []
+    assert os.getcwd() == str(tmp_path)

@@ -117,6 +117,7 @@ def run_matrix(out: Path, specs=STANDARD, controllers=CONTROLLERS, duration: flo
     from rich.progress import Progress
 
     faults = [grammar.parse_spec(s) for s in specs]  # every spec is checked before anything runs
+    out = out.resolve()  # before the workers: an FMU's constructor moves the working directory (plant_fmu.fmu)
     out.mkdir(parents=True, exist_ok=True)
     cases = [(c, i, spec, fault) for c in controllers for i, (spec, fault) in enumerate([(None, None), *zip(specs, faults)])]
     results: dict[tuple[str, int], dict] = {}
