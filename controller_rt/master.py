@@ -316,6 +316,16 @@ class DriveMaster:
             self.notes.append(note)
             log.info("%s", note)
 
+    def _probe_optional(self, node, s: Setting) -> None:
+        """Read an object the drive may lack (the dry run writes nothing): absent, noted."""
+        try:
+            node.sdo.upload(s.index, s.sub)
+        except SdoAbortedError as exc:
+            if exc.code in ABSENT_ABORTS:
+                self._note_missing(node, s, exc.code)
+        except SdoCommunicationError as exc:
+            raise BootError(f"node {node.id}: no SDO answer reading {s.what} (0x{s.index:04X}): {exc}") from None
+
     def _write_optional(self, node, s: Setting) -> None:
         """Write an object the drive may lack. Absent (ABSENT_ABORTS): noted, not fatal.
         Read-only (0x06010002): fine if it already holds the value, else fatal. Any other abort
@@ -376,34 +386,45 @@ class DriveMaster:
                 verdict, match = "the drives match the description", True
             except BootError as exc:
                 verdict, match = str(exc), False
+            for i, node in enumerate(self.nodes):  # which of what the boot would write each drive has
+                for setting in self.optional_settings(i):
+                    self._probe_optional(node, setting)
             self._note_lockstep()
         finally:
             self.detach()
-        plan = {node.id: [f"{s.name} = {s.value} ({s.what})" for s in self.protections(n)]
-                for n, node in enumerate(self.nodes)}
+        absent = {(m["node"], m["object"]) for m in self.missing}
+        plan = {node.id: [f"{s.name} = {s.value} ({s.what})" for s in self.protections(n)
+                          if (node.id, s.name) not in absent] for n, node in enumerate(self.nodes)}
         return {"description": self.drives.name, "found": found, "verdict": verdict, "match": match,
-                "would_set": plan, "notes": list(self.notes),
+                "would_set": plan, "notes": list(self.notes), "missing": list(self.missing),
                 "period_us": round(self.period * 1e6)}
+
+    def optional_settings(self, i: int) -> list[Setting]:
+        """What the boot writes to node i where the drive has it, in the order it writes them:
+        0x1019, 0x60C2:01, 0x60C2:02, 0x1016:01, then the monitors (`protections`)."""
+        value, exp = period_exponent(self.period)
+        without_cycle = "the drive takes its cycle from 0x1006 alone"
+        return [Setting(cia.SYNC_COUNTER_OVERFLOW_VALUE, 0, "B", cs.SYNC_COUNTER_OVERFLOW,
+                        "synchronous counter overflow value 0x1019", "the drive reads SYNCs without their counter"),
+                Setting(cia.INTERPOLATION_TIME_PERIOD, 1, "B", value, "interpolation time period value 0x60C2:01",
+                        without_cycle),
+                Setting(cia.INTERPOLATION_TIME_PERIOD, 2, "b", exp, "interpolation time index 0x60C2:02", without_cycle),
+                Setting(cia.CONSUMER_HEARTBEAT_TIME, 1, "I", (MASTER_NODE_ID << 16) | self.consumer_timeout_ms,
+                        "consumer heartbeat time 0x1016:01", "the drive does not watch the master's heartbeat"),
+                *self.protections(i)]
 
     def _configure(self, node) -> None:
         n = self.axes_per_node
         us = round(self.period * 1e6)
-        value, exp = period_exponent(self.period)
+        sync_counter, *cycle, consumer = self.optional_settings(i := self.nodes.index(node))[:4]
         # 0x1019 may only change while 0x1006 is 0 (CiA 301), so it goes first
-        self._write_optional(node, Setting(cia.SYNC_COUNTER_OVERFLOW_VALUE, 0, "B", cs.SYNC_COUNTER_OVERFLOW,
-                                           "synchronous counter overflow value 0x1019",
-                                           "the drive reads SYNCs without their counter"))
+        self._write_optional(node, sync_counter)
         self._sdo_write(node, cia.COMMUNICATION_CYCLE_PERIOD, 0, "I", us, "communication cycle period [µs]")
-        for sub, fmt, v, what in ((1, "B", value, "interpolation time period value 0x60C2:01"),
-                                  (2, "b", exp, "interpolation time index 0x60C2:02")):
-            self._write_optional(node, Setting(cia.INTERPOLATION_TIME_PERIOD, sub, fmt, v, what,
-                                               "the drive takes its cycle from 0x1006 alone"))
-        self._write_optional(node, Setting(cia.CONSUMER_HEARTBEAT_TIME, 1, "I",
-                                           (MASTER_NODE_ID << 16) | self.consumer_timeout_ms,
-                                           "consumer heartbeat time 0x1016:01",
-                                           "the drive does not watch the master's heartbeat"))
+        for setting in cycle:
+            self._write_optional(node, setting)
+        self._write_optional(node, consumer)
         self._sdo_write(node, cia.PRODUCER_HEARTBEAT_TIME, 0, "H", self.heartbeat_ms, "producer heartbeat [ms]")
-        for setting in self.protections(self.nodes.index(node)):
+        for setting in self.protections(i):
             self._write_optional(node, setting)
         self._map_pdo(node, cia.RPDO1_COMMUNICATION, cia.RPDO1_MAPPING, cia.rpdo1_id(node.id),
                       self.profile.rpdo_entries, "RPDO1")

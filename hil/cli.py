@@ -214,6 +214,8 @@ def format_dry_run(report: dict) -> str:
             lines.append(f"  axis {ax['axis']}: {shown}")
     for node, items in report["would_set"].items():
         lines.append(f"node {node} would get: " + ("; ".join(items) or "nothing beyond the standard set-up"))
+    lines += [f"node {m['node']}: no {m['object']} {m['what']} (abort {m['abort']}, {m['meaning']}): {m['without']}"
+              for m in report.get("missing", [])]
     lines += [f"note: {n}" for n in report.get("notes", [])]
     lines.append(report["verdict"])
     return "\n".join(lines)

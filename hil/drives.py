@@ -26,7 +26,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from hil.errors import ConfigError
 from hil.jit import jitable
@@ -39,6 +39,9 @@ CIA402_SERVO_DEVICE_TYPE = 0x00020192  # 0x1000: CiA 402 (0x0192), servo drive (
 CST_MODE = 10  # 0x6060: cyclic synchronous torque; 0x6502 bit 9 says the drive supports it
 CST_SUPPORTED_BIT = 1 << (CST_MODE - 1)
 MANUFACTURER_AREA = (0x2000, 0x5FFF)  # CiA 301's manufacturer-specific profile area of the dictionary
+# the objects the master uses where a drive has them (docs/drives.md): a simulated drive may lack
+# each; "0xIIII" is the whole object, "0xIIII:SS" one sub-index
+OPTIONAL_OBJECTS = ("0x1019", "0x60C2", "0x1016", "0x1016:01", "0x1400:05", "0x6502")
 
 
 @jitable
@@ -93,6 +96,16 @@ class AxisDrive:
     # 0x2100; a real drive's manufacturer area (0x2000..0x5FFF, CiA 301) means what its vendor
     # says, so the master maps an echo only where the description names it, never by presence.
     sync_counter_echo: Annotated[int, spec(desc="the SYNC counter echo's index (0: none)", ge=0)] = 0x2100
+    # what the bench's simulator is, as this drive (the master reads neither: it finds out by SDO)
+    transitions: Annotated[Literal["at_sync", "on_arrival"],
+                           spec(desc="a controlword in a synchronous RPDO takes effect at the next SYNC, the "
+                                     "last one winning (CiA 301), or on arrival (a lenient simulator)")] = "at_sync"
+    absent_objects: Annotated[tuple[str, ...], spec(desc="optional objects the simulated drive does not have: "
+                                                         + ", ".join(OPTIONAL_OBJECTS))] = ()
+
+    def absent(self) -> frozenset[tuple[int, int | None]]:
+        """`absent_objects` as (index, sub-index), sub-index None for a whole object."""
+        return frozenset((int(o[:6], 16), int(o[7:], 16) if len(o) > 6 else None) for o in self.absent_objects)
 
     @property
     def code_per_volt(self) -> float:
@@ -257,6 +270,9 @@ def _from_table(where: str, table: dict) -> DriveDescription:
     axes = {a: replace(getattr(base, a), **check(AxisDrive, table.pop(a, {}), where=where, section=f"[{a}]"))
             for a in ("x", "y")}
     for a, drive in axes.items():
+        if unknown := [o for o in drive.absent_objects if o.upper().replace("X", "x") not in OPTIONAL_OBJECTS]:
+            raise ConfigError(f"{where}: [{a}].absent_objects: {bad_value_message(unknown[0], 'should be one of ' + ', '.join(OPTIONAL_OBJECTS))}")
+        axes[a] = drive = replace(drive, absent_objects=tuple(o.upper().replace("X", "x") for o in drive.absent_objects))
         if drive.sync_counter_echo and not MANUFACTURER_AREA[0] <= drive.sync_counter_echo <= MANUFACTURER_AREA[1]:
             raise ConfigError(f"{where}: [{a}].sync_counter_echo: 0x{drive.sync_counter_echo:X}: should be 0 (none) "
                               "or an index of the manufacturer-specific area 0x2000..0x5FFF (CiA 301)")

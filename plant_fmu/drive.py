@@ -20,7 +20,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from canopen.objectdictionary import ODRecord, ODVariable
+from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 
 from hil.can import cia
 from hil.can import schedule as cs
@@ -65,9 +65,15 @@ class DriveNode:
         self.axes = axes  # gantry axes served, 0 = x, 1 = y; local axis a is axes[a]
         self.drives = tuple(drives) if drives is not None else tuple(PRESETS["bench"].axes[a] for a in axes)
         self.od = odx.load_od(node_id, len(axes), axes=self.drives)
+        # what this drive is beyond its units (hil.drives.AxisDrive): the optional objects it
+        # lacks, whether it has the SYNC counter echo, and when an RPDO's controlword takes effect
+        self.absent = frozenset().union(*(d.absent() for d in self.drives))
+        self.echo = all(d.sync_counter_echo for d in self.drives)
+        self.strict = any(d.transitions == "at_sync" for d in self.drives)
+        self.held: tuple[int, ...] | None = None  # strict: the controlwords of the last RPDO since the SYNC
         self.defaults: dict[tuple[int, int], object] = {}
         for obj in self.od.values():
-            for var in (obj.values() if isinstance(obj, ODRecord) else [obj]):
+            for var in (obj.values() if isinstance(obj, (ODRecord, ODArray)) else [obj]):
                 if isinstance(var, ODVariable) and var.default is not None:
                     self.defaults[(var.index, var.subindex)] = var.default
         self.values = dict(self.defaults)
@@ -125,7 +131,7 @@ class DriveNode:
         n, fd = len(self.axes), len(self.axes) == 2
         if rec == cia.RPDO1_MAPPING:
             return [cs.rpdo_mapping(n)]
-        return [cs.tpdo_mapping(n, stamped, fd) for stamped in (False, True)]
+        return [cs.tpdo_mapping(n, stamped, fd) for stamped in ((False, True) if self.echo else (False,))]
 
     def mapping_problem(self) -> str | None:
         """Why the configured PDO mapping is not a cyclic synchronous torque layout, or None; sets
@@ -137,7 +143,7 @@ class DriveNode:
                 runs = " or ".join("[" + ", ".join(f"0x{v:08X}" for v in want) + "]" for want in layouts)
                 return f"{what} mapping 0x{rec:04X} is [{', '.join(f'0x{v:08X}' for v in have)}], the drive runs {runs}"
             if rec == cia.TPDO1_MAPPING:
-                self.stamped = have == layouts[1]
+                self.stamped = len(layouts) > 1 and have == layouts[1]
         return None
 
     @property
@@ -151,10 +157,24 @@ class DriveNode:
         return (node, ms / 1000.0) if node and ms else None
 
     # -- cyclic -------------------------------------------------------------------------------
-    def on_rpdo(self, controlwords, torques) -> None:
-        for a, (cw, tq) in enumerate(zip(controlwords, torques)):
-            self.cia402[a].on_controlword(cw)
+    def on_rpdo(self, controlwords, torques, at_once: bool = False) -> None:
+        """An RPDO processed: its torques, and its controlwords at once where the drive is lenient
+        or `at_once` (the native loop held the frame to the SYNC already), else at the next SYNC
+        (`at_sync`), the last RPDO before it winning (CiA 301 synchronous RPDO)."""
+        for a, tq in enumerate(torques):
             self.target_torque[a] = tq
+        if self.strict and not at_once:
+            self.held = tuple(controlwords)
+            return
+        for a, cw in enumerate(controlwords):
+            self.cia402[a].on_controlword(cw)
+
+    def at_sync(self) -> None:
+        """A SYNC: the controlwords held since the last one take effect."""
+        if self.held is not None:
+            held, self.held = self.held, None
+            for a, cw in enumerate(held):
+                self.cia402[a].on_controlword(cw)
 
     def torque_limits(self, a: int) -> tuple[int, int]:
         """(torque offset 0x60B2, max torque 0x6072) of axis `a` [per mille]."""
@@ -176,6 +196,7 @@ class DriveNode:
     def reset_device_control(self) -> None:
         """After a reset the device control starts again: SWITCH ON DISABLED, mode not set."""
         self.cia402 = [Cia402Drive() for _ in self.axes]
+        self.held = None
         self.target_torque = [0] * len(self.axes)
 
     def complete_quick_stop(self) -> None:
@@ -197,6 +218,7 @@ class DriveNode:
         self.last_sync_us: int | None = None  # the last SYNC, in any state (the window's start)
         self._sync_lost = self._rpdo_lost = self._outside_window = False
         self.rpdo_fresh = False           # an RPDO came since the last SYNC
+        self.held = None                  # a held controlword does not outlive an NMT state change
         self.cycles = 0                   # SYNCs answered since NMT start
 
     def abort_option(self, a: int) -> int:
@@ -300,14 +322,17 @@ class DriveNode:
         self._offset = [self.values.get((cia.axis_index(cia.TORQUE_OFFSET, a), 0), 0) for a in range(n)]
 
     def _var(self, index: int, sub: int) -> ODVariable:
-        if index not in self.od:
+        base = self._axis_of(index)[0]
+        if index not in self.od or (base, None) in self.absent:
             raise SdoAbort(ABORT_NO_OBJECT, f"0x{index:04X}")
         obj = self.od[index]
         if isinstance(obj, ODVariable):
             if sub != 0:
                 raise SdoAbort(ABORT_NO_SUBINDEX, f"0x{index:04X}sub{sub}")
             return obj
-        if sub not in obj:
+        # an ARRAY has the sub-indices its sub 0 counts (canopen's ODArray makes up any other)
+        beyond = isinstance(obj, ODArray) and sub > (obj.subindices[0].default or 0)
+        if sub not in obj or beyond or (base, sub) in self.absent:
             raise SdoAbort(ABORT_NO_SUBINDEX, f"0x{index:04X}sub{sub}")
         return obj[sub]
 
@@ -335,7 +360,7 @@ class DriveNode:
             cia.ERROR_CODE: lambda: self.cia402[a].error_code,
         }.get(base) if a >= 0 else {
             cia.HIGH_RESOLUTION_TIME_STAMP: lambda: self.stamp_us & 0xFFFFFFFF,
-            cia.SYNC_COUNTER_ECHO: lambda: self.sync_counter,
+            cia.SYNC_COUNTER_ECHO: lambda: self.sync_counter if self.echo else odx.VENDOR_TEMPERATURE_C,
         }.get(index)
         return var.encode_raw(value() if value else self.values.get((index, sub), 0))
 

@@ -20,6 +20,9 @@ from hil.can import cia
 from hil.drives import CST_SUPPORTED_BIT, PRESETS, AxisDrive, FactorGroup
 
 EDS_PATH = Path(__file__).with_name("gantry.eds")
+# 0x2100 of a drive whose description names no SYNC counter echo: a vendor object of another
+# meaning, as a real drive's manufacturer area holds (a temperature [°C], read-only, not mappable)
+VENDOR_TEMPERATURE_C = 35
 AXIS_OBJECTS = (cia.ABORT_CONNECTION_OPTION, cia.ERROR_CODE, cia.CONTROLWORD, cia.STATUSWORD,
                 cia.MODES_OF_OPERATION, cia.MODES_OF_OPERATION_DISPLAY, cia.POSITION_ACTUAL_VALUE,
                 cia.VELOCITY_ACTUAL_VALUE, cia.TARGET_TORQUE, cia.MAX_TORQUE, cia.MOTOR_RATED_TORQUE,
@@ -77,6 +80,12 @@ def load_od(node_id: int, n_axes: int = 1, eds: str | Path = EDS_PATH, axes: Seq
                 rec.add_member(var)
         rec[0].max = 8
     axes = tuple(axes) if axes is not None else PRESETS["bench"].axes[:n_axes]
+    if not all(axis.sync_counter_echo for axis in axes[:n_axes]):
+        del od[cia.SYNC_COUNTER_ECHO]
+        var = ODVariable("Drive temperature", cia.SYNC_COUNTER_ECHO)
+        var.data_type, var.access_type, var.default, var.pdo_mappable = (
+            canopen.objectdictionary.UNSIGNED8, "ro", VENDOR_TEMPERATURE_C, False)
+        od.add_object(var)
     for a, axis in enumerate(axes[:n_axes]):
         for (index, sub), value in axis_values(axis).items():
             obj = od[cia.axis_index(index, a)]

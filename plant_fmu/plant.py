@@ -223,7 +223,7 @@ class Plant:
             io = canio_for(self._bus) if not python_faults else None
             if io is not None:
                 self._native = NativeLoop(io, self._fmu, self.cfg, self._volts_per_code, self._resolution,
-                                          self._experiment_set)
+                                          self._experiment_set, strict=any(n.strict for n in self.nodes))
                 self.cycle_in = "c"
         except NativeBuildError as exc:
             log.warning("plant: the cyclic path runs in Python (its C loop is not available: %s)", exc)
@@ -411,9 +411,9 @@ class Plant:
             return
         self.detections.cleared("rpdo_outside_window")
         if axis is None:  # one frame for both axes
-            node.on_rpdo(controlword, torque)
+            node.on_rpdo(controlword, torque, at_once=checked)
         else:
-            node.on_rpdo((controlword,), (torque,))
+            node.on_rpdo((controlword,), (torque,), at_once=checked)
         if self._enabled:
             self._note_enabled()
 
@@ -434,6 +434,8 @@ class Plant:
         k = self._sync_cycle(live, timestamp, counter)
         if k is None:
             return
+        for node in live:  # the controlwords held since the last SYNC (a strict drive) take effect
+            node.at_sync()
         sync_period = timestamp - self._last_sync_ts if self._last_sync_ts is not None else 0.0
         self._last_sync_ts = timestamp
         latch_us, dt = self._sync_time(k, timestamp)

@@ -233,16 +233,18 @@ def test_torque_is_refused_before_operation_enabled():
         rig.thread.join(2)
         data = cs.FdProfile(1).encode_rpdo(0x0F, 10000, 10000)[0][1]  # enable op from SWITCH ON DISABLED: refused
         plant.on_rpdo(0x201, data)
-        assert node.cia402[0].state is State.SWITCH_ON_DISABLED
         plant.on_sync(0.0)
+        assert node.cia402[0].state is State.SWITCH_ON_DISABLED
         plant.on_sync(0.0002)
         assert plant.record()["torque_x"].tolist() == [0, 0]
-        plant.on_rpdo(0x201, cs.FdProfile(1).encode_rpdo(0x06, 10000, 10000)[0][1])
-        plant.on_rpdo(0x201, cs.FdProfile(1).encode_rpdo(0x07, 10000, 10000)[0][1])
+        for i, cw in enumerate((0x06, 0x07)):  # a synchronous RPDO's controlword takes effect at the SYNC
+            plant.on_rpdo(0x201, cs.FdProfile(1).encode_rpdo(cw, 10000, 10000)[0][1])
+            plant.on_sync(0.0004 + i * 0.0002)
         plant.on_rpdo(0x201, data)
+        assert node.cia402[0].state is State.SWITCHED_ON
+        plant.on_sync(0.0008)
         assert node.cia402[0].state is State.OPERATION_ENABLED
-        plant.on_sync(0.0004)
-        assert plant.record()["torque_x"][-1] == 10000
+        assert plant.record()["torque_x"].tolist() == [0, 0, 0, 0, 10000]
 
 
 def test_wrong_length_and_unknown_frames_are_survived():

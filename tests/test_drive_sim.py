@@ -34,8 +34,9 @@ def enabled(objects: dict | None = None, preset: str = "drive-1ms") -> DriveNode
         node.sdo.write(index, sub, data)
     node.on_nmt(cia.NMT_START)
     assert node.nmt_state == cia.OPERATIONAL
-    for cw in (SHUTDOWN, SWITCH_ON, ENABLE_OP):
+    for cw in (SHUTDOWN, SWITCH_ON, ENABLE_OP):  # one RPDO a cycle, each taking effect at its SYNC
         node.on_rpdo((cw,), (0,))
+        node.at_sync()
     assert node.cia402[0].state is State.OPERATION_ENABLED
     return node
 
@@ -153,3 +154,75 @@ def test_drives_on_one_bus_answer_sync_independently():
             master.shutdown()
     assert ids.count(cia.tpdo1_id(1)) == 5, [hex(i) for i in ids]
     assert cia.tpdo1_id(2) not in ids
+
+
+# -- the strict drive: what the standard lets a real drive do (AxisDrive.transitions, absent_objects)
+
+QUICK_STOP = 0x02
+
+
+def _node(**axis) -> DriveNode:
+    from dataclasses import replace
+    return DriveNode(1, (0,), (replace(PRESETS["drive-1ms"].x, **axis),))
+
+
+@pytest.mark.parametrize("transitions, state", [("at_sync", State.READY_TO_SWITCH_ON),
+                                                ("on_arrival", State.QUICK_STOP_ACTIVE)])
+def test_a_controlword_takes_effect_at_the_sync_the_last_rpdo_winning(transitions, state):
+    """Quick stop, then Shutdown, in two RPDOs before one SYNC: a drive that takes synchronous RPDOs
+    at the SYNC (the default) takes the last one, transition 8 (it coasts); the lenient one, by
+    name, takes both as they come (the quick stop, and then no Shutdown from QUICK STOP ACTIVE)."""
+    node = _node(transitions=transitions)
+    node.sdo.write(cia.MODES_OF_OPERATION, 0, bytes([cia.MODE_CST]))
+    node.on_nmt(cia.NMT_START)
+    for cw in (SHUTDOWN, SWITCH_ON, ENABLE_OP):
+        node.on_rpdo((cw,), (0,))
+        node.at_sync()
+    assert node.cia402[0].state is State.OPERATION_ENABLED
+    node.on_rpdo((QUICK_STOP,), (0,))
+    node.on_rpdo((SHUTDOWN,), (0,))
+    if transitions == "at_sync":
+        assert node.cia402[0].state is State.OPERATION_ENABLED  # nothing until the SYNC
+    node.at_sync()
+    assert node.cia402[0].state is state
+
+
+@pytest.mark.parametrize("absent, index, sub, code", [
+    ("0x1019", 0x1019, 0, cia.ABORT_NO_OBJECT),
+    ("0x60C2", 0x60C2, 1, cia.ABORT_NO_OBJECT),
+    ("0x1016", 0x1016, 1, cia.ABORT_NO_OBJECT),
+    ("0x1016:01", 0x1016, 1, cia.ABORT_NO_SUBINDEX),
+    ("0x1400:05", 0x1400, 5, cia.ABORT_NO_SUBINDEX),
+    ("0x6502", 0x6502, 0, cia.ABORT_NO_OBJECT),
+])
+def test_an_optional_object_the_description_leaves_out_is_absent_with_the_cia301_code(absent, index, sub, code):
+    with pytest.raises(SdoAbort) as exc:
+        _node(absent_objects=(absent,)).sdo.read(index, sub)
+    assert exc.value.code == code
+    _node().sdo.read(index, sub)  # the drive of the full description has it
+
+
+def test_an_array_has_only_the_sub_indices_its_sub_0_counts():
+    """0x1016 has one consumer (sub 0 = 1): sub 2 is absent, not made up as canopen's ODArray would."""
+    node = _node()
+    assert node.sdo.read(0x1016, 0) == b"\x01"
+    with pytest.raises(SdoAbort) as exc:
+        node.sdo.read(0x1016, 2)
+    assert exc.value.code == cia.ABORT_NO_SUBINDEX
+
+
+def test_0x2100_is_the_sync_counter_echo_only_where_the_description_says_so():
+    """drive-1ms names no echo: its 0x2100 is a vendor's temperature, read-only and not mappable
+    (0x06040041); the bench's drive maps its echo there."""
+    node = _node()
+    assert node.sdo.read(0x2100, 0) == b"\x23"  # 35 °C
+    with pytest.raises(SdoAbort) as exc:
+        node.sdo.write(0x2100, 0, b"\x01")
+    assert exc.value.code == cia.ABORT_READ_ONLY
+    node.sdo.write(cia.TPDO1_MAPPING, 0, b"\x00")
+    with pytest.raises(SdoAbort) as exc:
+        node.sdo.write(cia.TPDO1_MAPPING, 3, _u32(0x21000008))
+    assert exc.value.code == cia.ABORT_NOT_MAPPABLE
+    echo = DriveNode(1, (0,), (PRESETS["bench"].x,))
+    echo.sdo.write(cia.TPDO1_MAPPING, 0, b"\x00")
+    echo.sdo.write(cia.TPDO1_MAPPING, 3, _u32(0x21000008))

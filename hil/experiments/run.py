@@ -471,6 +471,8 @@ def _collect(cfg: RunConfig, out: Path, busload, outcome: str = "completed", don
     indexes["stop"] = ({"cycle": c_done["stop_cycle"], "reason": c_done.get("reason"), "code": stop_code(c_done).name}
                        if c_done.get("stop_cycle") is not None else None)
     indexes["drives_end"] = p_done.get("drive_states")
+    # the master's own view of the end: every drive's TPDO confirmed it left OPERATION ENABLED
+    indexes["drives_confirmed_disabled"] = c_done.get("confirmed_disabled")
     indexes["plant_counts"] = p_done.get("counts")  # the drives' simulator's counters (SYNCs missed, overtaken, ...)
     # where each role's cycle ran (C or Python) and, in C, its thread's share of its core
     indexes["loops"] = {"controller": c_done.get("loop"), "plant": p_done.get("loop")}

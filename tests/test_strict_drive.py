@@ -1,0 +1,88 @@
+"""The master against the bench's simulator as a strict CiA 402 drive (hil.drives.AxisDrive:
+`transitions = "at_sync"`, the default, and `absent_objects`): whole runs, as processes over
+hostbus, at 1 ms on the classical profile with the `drive-1ms` description on both sides, as a
+real drive would be run. The same cases against a second implementation of such a drive, on
+canopen's LocalNode, are in test_master_localnode.py."""
+from __future__ import annotations
+
+import pytest
+from busrig import NO_ENVELOPE
+
+from hil.cli import main
+from hil.config import BusConfig, RunConfig
+from hil.drives import OPTIONAL_OBJECTS
+from hil.experiments import run as hilrun
+from hil.faults import parse_spec
+
+pytestmark = pytest.mark.timeout(120)
+
+DISABLED = {"SWITCH_ON_DISABLED", "READY_TO_SWITCH_ON"}  # what a confirmed Shutdown or quick stop leaves
+
+
+def run_1ms(tmp_path, mode: str, duration: float = 1.0, **kw) -> dict:
+    cfg = RunConfig(controller="dcarc", period=1e-3, profile="classical", drives="drive-1ms", mode=mode,
+                    duration=duration, telemetry_hub=None, envelope=dict(NO_ENVELOPE), **kw)
+    cfg, busload = hilrun.prepare(cfg, BusConfig(), None)
+    return hilrun.run(cfg, tmp_path, busload)
+
+
+def test_a_lockstep_run_completes_and_ends_with_the_drives_disabled(tmp_path):
+    idx = run_1ms(tmp_path, "lockstep")
+    assert idx["outcome"] == "completed" and idx["cycles"] == 1000
+    assert set(idx["drives_end"]) <= DISABLED, idx["drives_end"]
+
+
+@pytest.mark.realtime
+def test_a_realtime_run_ends_with_every_drive_disabled_confirmed_by_its_statusword(tmp_path):
+    """The Shutdown goes out right after a SYNC, inside the 0.5 ms synchronous window the master
+    sets, takes effect at the next SYNC, and the TPDOs of that one confirm it. A VM's stall makes
+    the run INVALID by its timing verdict, or, where the master's SYNC comes more than 1.5 periods
+    after the last, the drives' SYNC timeout quick-stops them and the master stops the run: the
+    end is then the quick stop, repeated until confirmed, and must hold the same."""
+    try:
+        idx = run_1ms(tmp_path, "realtime")
+        assert idx["outcome"] in ("completed", "invalid") and idx["stop"] is None, idx.get("stop")
+    except hilrun.RunError as exc:
+        idx = exc.value.indexes
+        assert idx is not None and idx["outcome"] == "fault", exc.value
+        assert "left OPERATION ENABLED: QUICK STOP ACTIVE" in idx["stop"]["reason"], idx["stop"]
+    assert set(idx["drives_end"]) <= DISABLED and len(idx["drives_end"]) == 2, idx["drives_end"]
+    assert idx["drives_confirmed_disabled"] is True
+
+
+@pytest.mark.realtime
+def test_a_drive_that_quick_stops_itself_is_detected_within_two_cycles(tmp_path):
+    """RPDOs lost for 20 ms from 0.5 s: each drive's RPDO deadline (0x1400:05 = 3 ms) runs out
+    and its 0x6007 = quick stop takes it to QUICK STOP ACTIVE, no fault bit (or earlier, where a
+    SYNC of the master comes more than 1.5 periods late, by the drive's SYNC timeout: the same
+    reaction). The master stops the run (exit 5) naming the node and the state, at most 2 cycles
+    after the drive left OPERATION ENABLED, by the plant's own record of when it did."""
+    with pytest.raises(hilrun.RunError) as exc:
+        run_1ms(tmp_path, "realtime", faults=[parse_spec("drop:frames=RPDO,at=0.5,for=20ms").to_dict()])
+    idx = exc.value.indexes
+    assert idx["outcome"] == "fault", idx.get("stop")
+    reason = idx["stop"]["reason"]
+    assert "left OPERATION ENABLED" in reason and ("QUICK STOP ACTIVE" in reason or "SWITCH ON DISABLED" in reason)
+    assert "node " in reason
+    left_at = idx["faults"]["drives_disabled_at"]
+    assert left_at is not None and 0 <= idx["stop"]["cycle"] - left_at["cycle"] <= 2, (idx["stop"], left_at)
+
+
+@pytest.mark.parametrize("absent", OPTIONAL_OBJECTS)
+def test_a_boot_without_an_optional_object_succeeds_and_names_it(tmp_path, capsys, absent):
+    sim = tmp_path / "lacking.toml"
+    body = f'absent_objects = ["{absent}"]\n'
+    sim.write_text(f'version = 1\npreset = "drive-1ms"\n[x]\n{body}[y]\n{body}')
+    rc = main(["run", "--dry-run", "--mode", "realtime", "--drives", "drive-1ms", "--sim-drives", str(sim),
+               "--profile", "classical", "--period", "0.001", "--out", str(tmp_path / "dry")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "the drives match the description" in out
+    if absent == "0x6502":  # read, not written: a note
+        assert "no 0x6502 supported drive modes" in out, out
+    else:
+        shown = [line for line in out.splitlines() if line.startswith(("node 1: no 0x", "node 2: no 0x"))]
+        assert len(shown) == 2 * (2 if absent == "0x60C2" else 1), out
+        code = "0x06090011" if ":" in absent else "0x06020000"
+        assert all(absent.split(":")[0] in line and f"abort {code}" in line for line in shown), out
+        assert f"{absent.split(':')[0]}" not in "".join(line for line in out.splitlines() if "would get" in line)
