@@ -9,6 +9,7 @@ OUT ?= results/paper
 # the paper needs the core, its figures (plots) and its matrix engine (campaign); the tests need
 # every extra (pyproject.toml says what each brings)
 $(VENV)/.installed-paper: pyproject.toml
+	scripts/install-deps paper
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[plots,campaign]'
@@ -25,7 +26,7 @@ paper: $(VENV)/.installed-paper
 	$(VENV)/bin/hil paper --out $(OUT)
 
 test: $(VENV)/.installed-test
-	scripts/install-test-deps
+	scripts/install-deps test
 	$(PY) -m pytest -q -rs --durations=15
 
 # the tests a developer runs between edits: all but the realtime runs, the VM's and the long ones
