@@ -36,8 +36,9 @@ def paper_run(tmp_path_factory):
 
 # Tests marked `realtime` (or `timing`) run SCHED_FIFO loops pinned to CPUs 0 and 1 and judge what
 # those CPUs give them: two suites side by side take turns for them, by a lock of the machine's,
-# instead of each judging a loop that the other suite's loops preempt.
-REALTIME_LOCK = os.environ.get("HIL_REALTIME_LOCK", "/tmp/hil-bench-realtime.lock")
+# instead of each judging a loop that the other suite's loops preempt. One lock per user: only
+# root gets SCHED_FIFO, and another user's suite could not open a file root made in /tmp.
+REALTIME_LOCK = os.environ.get("HIL_REALTIME_LOCK", f"/tmp/hil-bench-realtime-{os.getuid()}.lock")
 
 
 @pytest.fixture(autouse=True)
