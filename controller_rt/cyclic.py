@@ -41,7 +41,7 @@ from hil.role import EXIT_FAULT_STOP, EXIT_PROTECTIVE_STOP
 
 from .core import ControllerCore
 from .envelope import Limits, violation
-from .master import state_of
+from .master import emcy_note, note_emcy, state_of
 
 log = logging.getLogger("hil.controller")
 
@@ -112,6 +112,7 @@ class CyclicMaster:
         self.last_k = -1  # cycle index of the last SYNC sent
         self.detections = Detections("controller")
         self._last_cmd = (0, 0)
+        self.last_emcy: dict[int, int] = {}  # node -> its last EMCY code, the most recent node last
         self.counts = {"late_tpdo": 0, "stale_tpdo": 0, "emcy": 0, "overruns": 0, "unexpected": 0,
                        "skipped_ticks": 0}
         self.publish = publish  # telemetry push(row), never blocking; None for no telemetry
@@ -168,6 +169,7 @@ class CyclicMaster:
         if cia.in_range(cob_id, cia.EMCY_BASE):
             self.counts["emcy"] += 1
             code = int.from_bytes(bytes(msg.data[:2]), "little") if len(msg.data) >= 2 else 0
+            note_emcy(self.last_emcy, cob_id - cia.EMCY_BASE, code)
             if self.detections.saw("emcy", self.last_k, episode=False, node=cob_id - cia.EMCY_BASE, code=code):
                 log.warning("EMCY from node %d: error code 0x%04X", cob_id - cia.EMCY_BASE, code)
         elif cia.in_range(cob_id, cia.HEARTBEAT_BASE) and cob_id - cia.HEARTBEAT_BASE in self.node_ids:
@@ -216,16 +218,17 @@ class CyclicMaster:
             if w & cia.SW_FAULT:
                 self.detections.saw("drive_fault", k, statusword=w)
                 self.quick_stop()
-                raise CyclicError(k, f"node {cia.tpdo_node(cob_id)} reports FAULT (statusword 0x{w:04X}); quick "
-                                     "stop sent to every axis")
+                node = cia.tpdo_node(cob_id)
+                raise CyclicError(k, f"node {node} reports FAULT (statusword 0x{w:04X}"
+                                     f"{emcy_note(self.last_emcy, node)}); quick stop sent to every axis")
             if not cia.operation_enabled(w):
                 # the drive stopped itself without the fault bit: a quick stop by 0x6007 (SYNC loss,
                 # RPDO deadline, heartbeat), a disable; the master must not go on commanding it
                 self.detections.saw("drive_state", k, statusword=w)
                 self.quick_stop()
-                axis = "xy"[a if t.axis is None else t.axis]
-                raise CyclicError(k, f"node {cia.tpdo_node(cob_id)} axis {axis} left OPERATION ENABLED: "
-                                     f"{state_of(w)} (statusword 0x{w:04X}); quick stop sent to every axis")
+                axis, node = "xy"[a if t.axis is None else t.axis], cia.tpdo_node(cob_id)
+                raise CyclicError(k, f"node {node} axis {axis} left OPERATION ENABLED: {state_of(w)} (statusword "
+                                     f"0x{w:04X}{emcy_note(self.last_emcy, node)}); quick stop sent to every axis")
 
     def _collect(self, k: int, deadline_ns: int) -> _Sample | None:
         """The TPDOs that answer SYNC k, by deadline_ns; None if they were not all in by then."""

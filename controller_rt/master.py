@@ -47,6 +47,21 @@ def state_of(statusword: int) -> str:
     return f"UNKNOWN (0x{statusword:04X})"
 
 
+def emcy_note(last_emcy: dict[int, int], node: int) -> str:
+    """", EMCY 0xCODE from node N" for a stop's message: the EMCY that came with the stopping
+    node's reaction, else the most recent of another node's ({node: code}, the most recent
+    last); "" where none came."""
+    if not last_emcy:
+        return ""
+    sender = node if node in last_emcy else next(reversed(last_emcy))
+    return f", EMCY 0x{last_emcy[sender]:04X} from node {sender}"
+
+
+def note_emcy(last_emcy: dict[int, int], node: int, code: int) -> None:
+    last_emcy.pop(node, None)  # the most recent last
+    last_emcy[node] = code
+
+
 CONFIRM_TIMEOUT_S = 0.5  # after a fault, how long the master repeats Shutdown until the drives confirm
 # the objects the master reads at boot: their CiA 402 data types (struct formats) and names
 OBJECT_FORMATS = {0x6076: "I", 0x6072: "H", 0x60B2: "h", 0x608F: "I", 0x6091: "I", 0x6092: "I", 0x6502: "I"}

@@ -34,7 +34,7 @@ from .core import ControllerCore
 from .cyclic import COMMUNICATION_LOSS, START_TPDO_WAIT_S, CyclicError, EnvelopeStop
 from .envelope import Limits, describe, limits_tuple
 from .laws.compiled import compile_law
-from .master import state_of
+from .master import emcy_note, note_emcy, state_of
 
 log = logging.getLogger("hil.controller")
 
@@ -149,6 +149,7 @@ class NativeMaster:
         self.end_confirmed: bool | None = None
         self._held_open = False  # the last row handed over was held
         self.cpu_share = 0.0
+        self.last_emcy: dict[int, int] = {}  # node -> its last EMCY code, the most recent node last
         self._lib = _load()
         self._compiled = compile_law(core.law)
         self._k = self._compiled.constants(core.constants, limits_tuple(self.limits))
@@ -290,7 +291,7 @@ class NativeMaster:
         if cia.in_range(cob_id, cia.EMCY_BASE):
             code = int.from_bytes(data[:2], "little") if len(data) >= 2 else 0
             node = cob_id - cia.EMCY_BASE
-            self.last_emcy = (node, code)
+            note_emcy(self.last_emcy, node, code)
             if self.detections.saw("emcy", k, episode=False, node=node, code=code, **at):
                 log.warning("EMCY from node %d: error code 0x%04X", node, code)
         elif cia.in_range(cob_id, cia.HEARTBEAT_BASE):
@@ -328,8 +329,7 @@ class NativeMaster:
             raise CyclicError(k, f"{COMMUNICATION_LOSS} {int(c.stop_value)} cycles in a row{first}{quick}")
         if reason in (Stop.FAULT, Stop.LEFT_ENABLED):
             word = int(c.stop_word)
-            emcy = getattr(self, "last_emcy", None)
-            with_emcy = f", EMCY 0x{emcy[1]:04X} from node {emcy[0]}" if emcy else ""
+            with_emcy = emcy_note(self.last_emcy, int(c.stop_node))
             self.detections.saw("drive_fault" if reason is Stop.FAULT else "drive_state", k, statusword=word)
             what = "reports FAULT" if reason is Stop.FAULT else f"left OPERATION ENABLED: {state_of(word)}"
             raise CyclicError(k, f"node {c.stop_node} axis {'xy'[c.stop_axis]} {what} (statusword 0x{word:04X}"

@@ -17,6 +17,12 @@ builds the object dictionary in code and adds what a drive does on top:
   (built from its 0x1A00 mapping as written), and steps its plant over the next 0x1006 µs.
 - Plant: a 10 kg mass per axis, x'' = F / m, F = (0x6071 + 0x60B2) ‰ x rated force / 1000
   (0x6071 clamped to ±0x6072); 0x6064 = x in the description's position unit.
+- Monitors, each answered by 0x6007 while Operation Enabled and reported once per episode by an
+  EMCY (0x80 + id: the code, 0x1001, five zero bytes): the heartbeat consumer 0x1016:01 (armed by
+  the producer's first heartbeat, CiA 301; EMCY 0x8130) and the RPDO deadline 0x1400:05 (the
+  event timer of a synchronous RPDO as a deadline, armed by the first RPDO; EMCY 0x8250). A
+  thread of its own checks them every half millisecond, and ends a quick stop's ramp by the
+  drive's own clock once SYNCs have stopped.
 
 `absent` removes objects (an index, or (index, sub)); `refuse` makes an SDO write of an object
 abort with a given code; `vendor_2100` adds a manufacturer object 0x2100 that is NOT a SYNC
@@ -34,6 +40,11 @@ import can
 import canopen
 from canopen import objectdictionary as od
 from canopen.sdo import SdoAbortedError
+
+# CiA 301 emergency error codes
+EMCY_HEARTBEAT = 0x8130
+EMCY_RPDO_TIMEOUT = 0x8250
+MONITOR_S = 0.0005
 
 # CiA 301 SDO abort codes (table of SDO abort codes)
 NO_OBJECT = 0x06020000
@@ -204,10 +215,16 @@ class LocalNodeDrive:
         self.syncs = 0
         self.tpdos_sent = 0
         self.rpdos_applied = 0
+        self.emcys: list[int] = []
+        self._heartbeat_cob = None
         self._power_on()
         self._communication_defaults()
         self.network.notifier = can.Notifier(self.bus, self.network.listeners, 0.05)
         self._closed = False
+        self._monitor_stop = threading.Event()
+        self._monitor = threading.Thread(target=self._guard(self._watch), name=f"drive-{node_id}-monitors",
+                                         daemon=True)
+        self._monitor.start()
         # power on: INITIALISING -> boot-up -> PRE-OPERATIONAL
         self._boot()
 
@@ -216,6 +233,8 @@ class LocalNodeDrive:
         if self._closed:
             return
         self._closed = True
+        self._monitor_stop.set()
+        self._monitor.join(2.0)
         try:
             self.node.nmt.stop_heartbeat()
         finally:
@@ -248,9 +267,60 @@ class LocalNodeDrive:
             del self.node.data_store[index]
         self.node.nmt.stop_heartbeat()
         self._last_sync_ts = None
+        self._sync_mono: float | None = None
         self._latched = None
         self._tpdo_syncs = 0
         self._subscribe_rpdo()
+        self._subscribe_heartbeat(0)
+        self._clear_monitors()
+
+    # -- monitors: heartbeat consumer 0x1016:01, RPDO deadline 0x1400:05 -----------------------------
+    def _clear_monitors(self) -> None:
+        self._heartbeat_at = None  # monotonic s of the producer's last heartbeat; None: not armed
+        self._rpdo_at = None       # monotonic s of the last RPDO taken; None: not armed
+        self._heartbeat_lost = self._rpdo_lost = False
+
+    def _subscribe_heartbeat(self, consumer: int) -> None:
+        """0x1016:01 = producer node ID << 16 | time [ms]: listen to that producer's heartbeat."""
+        if self._heartbeat_cob is not None:
+            self.network.unsubscribe(self._heartbeat_cob, self._on_heartbeat_cb)
+            self._heartbeat_cob = None
+        producer = (consumer >> 16) & 0x7F
+        if producer and consumer & 0xFFFF:
+            self._heartbeat_cob = 0x700 + producer
+            self._on_heartbeat_cb = self._guard(self._on_heartbeat)
+            self.network.subscribe(self._heartbeat_cob, self._on_heartbeat_cb)
+
+    def _on_heartbeat(self, cob_id, data, timestamp) -> None:
+        with self.lock:
+            self._heartbeat_at = time.monotonic()
+            self._heartbeat_lost = False
+
+    def _watch(self) -> None:
+        while not self._monitor_stop.wait(MONITOR_S):
+            with self.lock:
+                now = time.monotonic()
+                period_s = (self._get(0x1006, 0, 0) or 1000) * 1e-6
+                if self.state == QSA and (self._sync_mono is None or now - self._sync_mono > 2 * period_s):
+                    # SYNCs have stopped: the quick stop's ramp runs on the drive's own clock
+                    self._finish_quick_stop("quick stop done, no SYNC")
+                if self.node.nmt.state != "OPERATIONAL":
+                    continue
+                consumer_ms = self._get(0x1016, 1, 0) & 0xFFFF
+                if self._heartbeat_at is not None and not self._heartbeat_lost and consumer_ms \
+                        and now - self._heartbeat_at > consumer_ms / 1000:
+                    self._heartbeat_lost = True
+                    self._communication_error(EMCY_HEARTBEAT, "heartbeat lost")
+                deadline_ms = self._get(0x1400, 5, 0)
+                if self._rpdo_at is not None and not self._rpdo_lost and deadline_ms \
+                        and now - self._rpdo_at > deadline_ms / 1000:
+                    self._rpdo_lost = True
+                    self._communication_error(EMCY_RPDO_TIMEOUT, "RPDO deadline")
+
+    def _communication_error(self, code: int, why: str) -> None:
+        self.emcys.append(code)
+        self.network.send_message(0x80 + self.id, struct.pack("<HB5x", code, 0x11))  # generic | communication
+        self._connection_abort(why)
 
     def _boot(self) -> None:
         self.node.nmt.send_command(0x82)  # state INITIALISING: canopen sends the boot-up 0x700+id [0]
@@ -324,6 +394,7 @@ class LocalNodeDrive:
             with self.lock:
                 if cmd == 0x01:
                     self.node.nmt.send_command(0x01)
+                    self._clear_monitors()
                 elif cmd == 0x02:
                     was = self.node.nmt.state
                     self.node.nmt.send_command(0x02)
@@ -444,6 +515,8 @@ class LocalNodeDrive:
             self._check_comm(index, sub, value)
         if index in (0x1600, 0x1A00):
             self._check_mapping(index, sub, value)
+        if (index, sub) == (0x1016, 1):
+            self._subscribe_heartbeat(value)
         if index == 0x6007 and not 0 <= value <= 3:
             raise SdoAbortedError(VALUE_RANGE)
         if index == 0x6060:
@@ -550,6 +623,8 @@ class LocalNodeDrive:
                 self.events.append(("rpdo_overwritten", self._latest_cw(self._latched, entries),
                                     self._latest_cw(data, entries)))
             self._latched = bytes(data)
+            self._rpdo_at = time.monotonic()  # the deadline restarts with each RPDO taken
+            self._rpdo_lost = False
 
     @staticmethod
     def _latest_cw(data, entries):
@@ -579,6 +654,7 @@ class LocalNodeDrive:
             if self.node.nmt.state != "OPERATIONAL":
                 return
             self.syncs += 1
+            self._sync_mono = time.monotonic()
             overflow = self._get(0x1019, 0, 0)
             if len(data) != (1 if overflow else 0):
                 self.events.append(("sync_length", len(data)))  # CiA 301: EMCY 0x8240 unexpected SYNC length

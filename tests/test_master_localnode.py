@@ -284,9 +284,9 @@ def test_a_refused_abort_connection_option_stops_the_boot():
 
 # -- 5. a short lockstep run -----------------------------------------------------------------------
 
-def run_role(channel, duration=2.0, envelope=None, timeout=20.0):
+def run_role(channel, duration=2.0, envelope=None, timeout=20.0, mode="lockstep"):
     cfg = RunConfig(duration=duration, telemetry_hub=None, drives="drive-1ms", profile="classical", period=PERIOD,
-                    mode="lockstep", envelope=dict(envelope or NO_ENVELOPE), boot_timeout=BOOT_TIMEOUT)
+                    mode=mode, envelope=dict(envelope or NO_ENVELOPE), boot_timeout=BOOT_TIMEOUT)
     cfg.bus = BusConfig(interface="virtual", channel=channel, fd=False).to_dict()
     cfg = cfg.validate()
     role = ControllerRole(cfg, bus=can.Bus(interface="virtual", channel=channel), close_bus=True)
@@ -335,8 +335,11 @@ def test_realtime_shutdown_disables_by_its_rpdo(caplog):
     """The Shutdown goes out right after a SYNC, inside the synchronous window the master set,
     and takes effect at the next one. The master of 1ffa95f sent it long after the loop's last
     SYNC: a strict drive discarded it and stayed enabled ('node 1 axis 1 still enabled')."""
+    # realtime: 0x1007 = 500 us; without the RPDO deadline, which a loaded host's 3 ms between the
+    # test's last RPDO and the end phase's first would trip (its own test is below)
+    no_deadline = replace(D1MS, x=replace(D1MS.x, rpdo_deadline_cycles=0), y=replace(D1MS.y, rpdo_deadline_cycles=0))
     with bench() as (_, drives, bus, masters):
-        m = new_master(bus, masters)  # realtime: 0x1007 = 500 us
+        m = new_master(bus, masters, drives=no_deadline)
         m.boot(BOOT_TIMEOUT)
         # the loop's last cycle: SYNC, then its RPDO within the window; the loop ends 1.5 ms later
         profile = m.profile
@@ -391,3 +394,86 @@ def test_a_drive_that_quick_stops_itself_is_detected_within_two_cycles():
         assert len(raised) == 1 and "node 2 axis y left OPERATION ENABLED" in str(raised[0]), raised
         assert role.outcome == "fault" and getattr(raised[0], "role_exit_code", None) == 5
         assert 0 <= raised[0].k - stopped_at[0] <= 2, (raised[0].k, stopped_at)
+
+
+# -- the drive's own monitors, and a realtime run --------------------------------------------------
+
+def emcy_codes(listener, timeout: float) -> dict[int, list[int]]:
+    """{node ID: [EMCY codes]} of the EMCYs (0x81, 0x82) seen within `timeout`."""
+    seen: dict[int, list[int]] = {}
+    end = time.monotonic() + timeout
+    while (left := end - time.monotonic()) > 0:
+        msg = listener.recv(left)
+        if msg is not None and msg.arbitration_id in (0x81, 0x82) and len(msg.data) == 8:
+            seen.setdefault(msg.arbitration_id - 0x80, []).append(struct.unpack_from("<H", bytes(msg.data))[0])
+    return seen
+
+
+def test_a_master_that_falls_silent_is_quick_stopped_by_the_drives_heartbeat_consumer():
+    """The master sets 0x1016:01 = its node ID 0x7F, 1000 ms. When its heartbeat stops, each drive
+    reports EMCY 0x8130 and takes its 0x6007 reaction, quick stop: the drives stop a dead master's
+    axes on their own."""
+    with bench() as (channel, drives, bus, masters):
+        m = new_master(bus, masters)
+        m.boot(BOOT_TIMEOUT)
+        assert all(d.state == OE for d in drives)
+        m.start_heartbeat()  # as the role does once the drives are enabled: the consumers arm on it
+        time.sleep(0.3)
+        listener = can.Bus(interface="virtual", channel=channel)
+        try:
+            m.stop_heartbeat()
+            seen = emcy_codes(listener, 1.6)
+        finally:
+            listener.shutdown()
+        assert seen == {1: [0x8130], 2: [0x8130]}
+        for d in drives:
+            assert ("abort connection (heartbeat lost): quick stop", OE, QSA) in d.history, d.history[-3:]
+            assert d.wait(lambda d=d: d.state == SOD, 1.0), d.history[-3:]  # the ramp ends without SYNCs
+        assert_no_drive_errors(drives)
+
+
+def test_an_rpdo_deadline_quick_stops_the_drive():
+    """Realtime boot: 0x1400:05 = 3 ms. SYNCs go on every millisecond, RPDOs stop: within the
+    deadline and a monitor's half millisecond each drive reports EMCY 0x8250 and quick-stops."""
+    with bench() as (channel, drives, bus, masters):
+        m = new_master(bus, masters)
+        m.boot(BOOT_TIMEOUT)
+        profile = m.profile
+        listener = can.Bus(interface="virtual", channel=channel)
+        try:
+            for k in range(5):  # a few cycles as the loop runs them: SYNC, then the RPDOs
+                bus.send(profile.sync_message(k))
+                for cob_id, data in profile.encode_rpdo(0x0F, 0, 0):
+                    bus.send(profile.message(cob_id, data))
+                time.sleep(PERIOD)
+            stopped = time.monotonic()
+            for k in range(5, 20):  # the master's RPDOs are lost from here
+                bus.send(profile.sync_message(k))
+                time.sleep(PERIOD)
+            seen = emcy_codes(listener, 0.2)
+        finally:
+            listener.shutdown()
+        # once per episode: a loaded host that sleeps past 3 ms in the first cycles makes two
+        assert sorted(seen) == [1, 2] and all(set(codes) == {0x8250} for codes in seen.values()), seen
+        for d in drives:
+            assert d.wait(lambda d=d: d.state != OE, 1.0)
+            assert ("abort connection (RPDO deadline): quick stop", OE, QSA) in d.history, d.history[-3:]
+        assert time.monotonic() - stopped < 1.0
+        assert_no_drive_errors(drives)
+
+
+def test_a_realtime_run_ends_with_the_drives_disabled_confirmed_by_their_statusword():
+    """A 1 s realtime run at 1 ms against the drives with their monitors on (0x1007 = 0.5 ms,
+    0x1400:05 = 3 ms, heartbeat consumer). It ends with the Shutdown taken at a SYNC; or, where a
+    stall of this process kept RPDOs from the drives for longer than their deadline, with the
+    drives' own quick stop, which the master detects and confirms. Either way each drive ends
+    disabled, and the master's end phase has its statusword's word for it."""
+    with bench() as (channel, drives, _, _m):
+        role, raised = run_role(channel, duration=1.0, mode="realtime")
+        assert raised == [] or "left OPERATION ENABLED" in str(raised[0]), raised
+        for d in drives:  # a quick stop's ramp ends two periods after the last SYNC
+            assert d.wait(lambda d=d: d.nmt_state == "STOPPED" and d.state in (SOD, READY), 2.0), d.history[-3:]
+        if not raised:
+            assert all(left_by_shutdown_rpdo(d) for d in drives), [d.history[-3:] for d in drives]
+        assert role.master.confirmed_disabled is True
+        assert_no_drive_errors(drives)

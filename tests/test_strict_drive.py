@@ -5,6 +5,8 @@ real drive would be run. The same cases against a second implementation of such 
 canopen's LocalNode, are in test_master_localnode.py."""
 from __future__ import annotations
 
+import re
+
 import pytest
 from busrig import NO_ENVELOPE
 
@@ -43,8 +45,8 @@ def test_a_realtime_run_ends_with_every_drive_disabled_confirmed_by_its_statuswo
         idx = run_1ms(tmp_path, "realtime")
         assert idx["outcome"] in ("completed", "invalid") and idx["stop"] is None, idx.get("stop")
     except hilrun.RunError as exc:
-        idx = exc.value.indexes
-        assert idx is not None and idx["outcome"] == "fault", exc.value
+        idx = exc.indexes
+        assert idx is not None and idx["outcome"] == "fault", exc
         assert "left OPERATION ENABLED: QUICK STOP ACTIVE" in idx["stop"]["reason"], idx["stop"]
     assert set(idx["drives_end"]) <= DISABLED and len(idx["drives_end"]) == 2, idx["drives_end"]
     assert idx["drives_confirmed_disabled"] is True
@@ -63,7 +65,9 @@ def test_a_drive_that_quick_stops_itself_is_detected_within_two_cycles(tmp_path)
     assert idx["outcome"] == "fault", idx.get("stop")
     reason = idx["stop"]["reason"]
     assert "left OPERATION ENABLED" in reason and ("QUICK STOP ACTIVE" in reason or "SWITCH ON DISABLED" in reason)
-    assert "node " in reason
+    # the EMCY named is the one the stopping drive sent with its reaction (RPDO deadline or SYNC timeout)
+    node = re.match(r"node (\d+) ", reason)
+    assert node and re.search(rf"EMCY 0x(8250|8100) from node {node[1]}\)", reason), reason
     left_at = idx["faults"]["drives_disabled_at"]
     assert left_at is not None and 0 <= idx["stop"]["cycle"] - left_at["cycle"] <= 2, (idx["stop"], left_at)
 
