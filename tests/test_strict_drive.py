@@ -90,3 +90,46 @@ def test_a_boot_without_an_optional_object_succeeds_and_names_it(tmp_path, capsy
         code = "0x06090011" if ":" in absent else "0x06020000"
         assert all(absent.split(":")[0] in line and f"abort {code}" in line for line in shown), out
         assert f"{absent.split(':')[0]}" not in "".join(line for line in out.splitlines() if "would get" in line)
+
+
+@pytest.mark.parametrize("transitions, state", [("at_sync", "READY_TO_SWITCH_ON"),
+                                                ("on_arrival", "SWITCH_ON_DISABLED")])
+def test_the_c_loop_holds_a_controlword_to_the_sync_the_last_one_winning(tmp_path, transitions, state):
+    """The plant's cyclic path in C (hostbus), lockstep: SYNC 0, then a quick stop and a Shutdown
+    in two RPDOs, then SYNC 1. The strict drive takes the Shutdown alone, at SYNC 1 (transition
+    8); the lenient one, by name, took the quick stop as it came, which the simulator ends at once
+    (CST without a ramp: SWITCH ON DISABLED), and no Shutdown from QUICK STOP ACTIVE."""
+    import uuid
+
+    from hil.can import cia
+    from hil.can import schedule as cs
+    from hil.can.bus import open_bus
+    from plant_fmu.plant import Plant
+
+    sim = tmp_path / "sim.toml"
+    sim.write_text(f'version = 1\n[x]\ntransitions = "{transitions}"\n[y]\ntransitions = "{transitions}"\n')
+    cfg = RunConfig(profile="fd", duration=0.01, telemetry_hub=None, sim_drives=str(sim),
+                    bus=BusConfig(interface="hostbus", channel=f"strict-{uuid.uuid4().hex[:8]}").to_dict()).validate()
+    master = open_bus(BusConfig(**cfg.bus))
+    plant = Plant(cfg, bus=open_bus(BusConfig(**cfg.bus)))
+    profile = cs.FdProfile(1)
+    try:
+        plant.open()
+        assert plant.cycle_in == "c"
+        node = plant.nodes[0]
+        node.nmt_state = cia.OPERATIONAL
+        for d in node.cia402:
+            d.set_mode_of_operation(cia.MODE_CST)
+            for cw in (0x06, 0x07, 0x0F):
+                d.on_controlword(cw)
+        frames = [profile.sync_message(0), *(profile.message(c, d) for c, d in profile.encode_rpdo(0x0F, 0, 0)),
+                  *(profile.message(c, d) for cw in (0x02, 0x06) for c, d in profile.encode_rpdo(cw, 0, 0)),
+                  profile.sync_message(1)]
+        for msg in frames:
+            master.send(msg)
+        with pytest.raises(TimeoutError):
+            plant.serve(timeout=0.3)
+        assert [d.state.name for d in node.cia402] == [state, state]
+    finally:
+        plant.close()
+        master.shutdown()
