@@ -196,3 +196,19 @@ def test_the_reference_bench_and_its_benchmark_file(tmp_path):
     assert first.name.endswith("-reference-lockstep.md") and second.name.endswith("-reference-lockstep-2.md")
     text = first.read_text()
     assert "- machine: " in text and "- commit: " in text and "- command: `hil bench" in text and table in text
+
+
+def test_the_campaign_bench_times_the_paper_and_the_study_on_one_and_two_workers(tmp_path):
+    """`hil bench --campaign`, on one plant of the robustness study: 18 paper cases, then 6 study
+    cases on 1 worker and on 2, each with its own wall time, cases/s and the ratio of the two."""
+    from hil.experiments.bench import bench_campaign, format_campaign
+
+    r = bench_campaign(tmp_path, plants=1)
+    assert r["paper"]["cases"] == 18 and r["paper"]["per_case_s"] == pytest.approx(r["paper"]["seconds"] / 18)
+    runs = r["robustness"]
+    assert sorted(runs) == [1, 2] and all(run["cases"] == 6 for run in runs.values())
+    assert r["speedup_2_over_1"] == pytest.approx(runs[2]["cases_per_s"] / runs[1]["cases_per_s"])
+    assert all(run["cases_per_s"] == pytest.approx(6 / run["seconds"]) for run in runs.values())
+    table = format_campaign(r)
+    assert table.count("| robustness study, first 1 plants | 6 |") == 2 and "2 workers ÷ 1:" in table
+    assert (tmp_path / "robustness-2" / "table.csv").is_file() and (tmp_path / "paper" / "results.json").is_file()

@@ -19,7 +19,7 @@ import numpy as np
 from hil import children
 from hil.can import netns
 from hil.config import CONTROLLERS, PAPER_PERIOD_S, BusConfig, RunConfig
-from hil.errors import BusError, ConfigError
+from hil.errors import BusError, ConfigError, RunError
 from hil.net import free_port
 
 # The benchmarks' libraries (python-can, the roles, the runner, telemetry) are imported in the
@@ -190,6 +190,53 @@ def bench_reference(console=None) -> dict:
         best = min(best, time.perf_counter() - t0)
     return {"cycles": int(rows.size), "seconds": best, "cycles_per_s": rows.size / best,
             "real_time_factor": cfg.duration / best}
+
+
+ROBUSTNESS = Path(__file__).resolve().parents[2] / "campaigns" / "robustness.toml"
+
+
+def bench_campaign(out: Path, plants: int = 20, console=None) -> dict:
+    """`hil paper` (18 cases, 2 workers) per case, and the robustness study's first `plants`
+    plants (6 cases each) on 1 worker and on 2, without figures: each wall time as a user sees
+    it, the local cluster's start included."""
+    import tomllib
+
+    from hil.experiments.campaigns.engine import run_campaign
+    from hil.experiments.campaigns.schema import parse_campaign
+    from hil.experiments.paper import run_paper
+
+    say = console.print if console else print
+    say("campaign bench: hil paper on 2 workers ...")
+    t0 = time.perf_counter()
+    run_paper(RunConfig(), out / "paper", jobs=2, console=console)
+    paper_s = time.perf_counter() - t0
+    data = tomllib.loads(ROBUSTNESS.read_text())
+    data["draws"]["plants"] = plants
+    campaign = parse_campaign(data, str(ROBUSTNESS), base=ROBUSTNESS.parent)
+    runs = {}
+    for workers in (1, 2):
+        say(f"campaign bench: {plants} plants of the robustness study on {workers} worker(s) ...")
+        t0 = time.perf_counter()
+        result = run_campaign(campaign, out / f"robustness-{workers}", workers=workers, fresh=True, console=console,
+                              plots=False, command="hil bench --campaign")
+        wall = time.perf_counter() - t0
+        if result.failed:
+            raise RunError(f"campaign bench: {len(result.failed)} case(s) failed, e.g. {result.failed[0]}")
+        runs[workers] = {"cases": len(result.cases), "seconds": wall, "cases_per_s": len(result.cases) / wall}
+    return {"paper": {"cases": 18, "seconds": paper_s, "per_case_s": paper_s / 18}, "robustness": runs,
+            "speedup_2_over_1": runs[2]["cases_per_s"] / runs[1]["cases_per_s"]}
+
+
+def format_campaign(r: dict) -> str:
+    p, runs = r["paper"], r["robustness"]
+    lines = ["| campaign | cases | workers | wall [s] | cases/s | s per case |", "|---|---|---|---|---|---|",
+             f"| `hil paper` | {p['cases']} | 2 | {p['seconds']:.1f} | {p['cases'] / p['seconds']:.2f} "
+             f"| {p['per_case_s']:.2f} |"]
+    for workers, run in sorted(runs.items()):
+        lines.append(f"| robustness study, first {run['cases'] // 6} plants | {run['cases']} | {workers} "
+                     f"| {run['seconds']:.1f} | {run['cases_per_s']:.2f} | {run['seconds'] / run['cases']:.2f} |")
+    lines += ["", f"2 workers ÷ 1: {r['speedup_2_over_1']:.2f}× the cases/s."]
+    return "\n".join(lines)
 
 
 def format_reference(r: dict) -> str:
@@ -390,6 +437,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--fidelity: the drive description (drive-1ms for 1 ms classical)")
     p.add_argument("--rescale-gains", action="store_true",
                    help="--fidelity: the paper's gains scaled to the period (bandwidth x 0.2 ms / period)")
+    p.add_argument("--campaign", action="store_true",
+                   help="hil paper's time per case, and robustness-study cases/s on 1 and 2 workers")
     p.add_argument("--soak", action="store_true",
                    help="a long realtime run, each process's RSS, CPU, lost samples and timing sampled (root)")
     p.add_argument("--minutes", type=float, default=30.0, help="--soak: how long (default 30)")
@@ -419,11 +468,14 @@ def run(args) -> int:
         report["soak"] = soak(out / "soak", minutes=args.minutes, console=console, period=args.period)
         md += ["## Soak: memory over a long run", "", format_soak(report["soak"]), "",
                "![RSS against time](soak/soak_rss.png)", ""]
-    if not (args.lockstep or args.timing or args.fidelity or args.soak or args.reference):
-        args.lockstep = args.timing = args.reference = True
+    if not (args.lockstep or args.timing or args.fidelity or args.soak or args.reference or args.campaign):
+        args.lockstep = args.timing = args.reference = args.campaign = True
     if args.reference:
         report["reference"] = bench_reference(console=console)
         md += ["## The in-process reference", "", format_reference(report["reference"]), ""]
+    if args.campaign:
+        report["campaign"] = bench_campaign(out / "campaign", console=console)
+        md += ["## Experiment matrices and campaigns", "", format_campaign(report["campaign"]), ""]
     if args.fidelity:
         if args.runs < 1:
             raise ConfigError(f"--runs: {args.runs} must be at least 1")
@@ -448,7 +500,7 @@ def run(args) -> int:
     return 0
 
 
-SUBJECTS = ("reference", "lockstep", "timing", "fidelity", "soak")
+SUBJECTS = ("reference", "campaign", "lockstep", "timing", "fidelity", "soak")
 DOCS_BENCHMARKS = Path(__file__).resolve().parents[2] / "docs" / "benchmarks"
 
 
