@@ -34,6 +34,12 @@ def unknown_field_message(name, known) -> str:
     return f"unknown field (did you mean {close[0]!r}?)" if close else f"unknown field (known: {', '.join(known)})"
 
 
+def key_of(loc) -> str:
+    """A field's place as every message of the project writes it: `bus.bitrate`, `node_ids[1]`,
+    `axes.controller[0]` (pydantic's error location: names, and list positions as ints)."""
+    return "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in loc).lstrip(".")
+
+
 def bad_value_message(value, expected: str) -> str:
     """The project's one wording of a bad value, `VALUE: what was expected`; a tuple shown as the
     JSON or TOML list it was read from."""
@@ -60,7 +66,7 @@ def check(schema, data, required: tuple[str, ...] = (), where: str = "", section
         for err in errors:
             if err["type"] == "too_short" and any(e["loc"][:len(err["loc"])] == err["loc"] != e["loc"] for e in errors):
                 continue  # pydantic counts a tuple's items after dropping the bad ones, named already
-            loc = ".".join(str(x) for x in err["loc"])
+            loc = key_of(err["loc"])
             if err["type"] == "extra_forbidden":
                 problems.append(f"{loc}: {unknown_field_message(err['loc'][-1], _known(schema, err['loc'][:-1]))}")
             else:

@@ -27,7 +27,7 @@ def _with(**changes):
 
 BAD_FILES = {
     "wrong type": (_with(period="abc"), "period: 'abc'"),
-    "wrong type in a list": (_with(node_ids=["one"]), "node_ids.0: 'one'"),
+    "wrong type in a list": (_with(node_ids=["one"]), "node_ids[0]: 'one'"),
     "bool for a number": (_with(duration=True), "duration: True"),
     "missing field": (_with(controller=KeyError), "controller: missing"),
     "unknown field": (_with(perid=0.001), "perid: unknown field (did you mean 'period'?)"),

@@ -55,7 +55,7 @@ BAD_DESCRIPTIONS = [
     ('version = 1\n[y]\nabort_option = 7', "[y].abort_option: 7: Input should be less than or equal to 3"),
     ('version = 1\n[y]\nsync_counter_echo = 4096', "[y].sync_counter_echo: 0x1000: should be 0"),
     ('version = 1\nchannels = ["can0"]', "channels: ['can0']: Tuple should have at least 2 items"),
-    ('version = 1\nnodes = [1, 128]', "nodes.1: 128: Input should be less than or equal to 127"),
+    ('version = 1\nnodes = [1, 128]', "nodes[1]: 128: Input should be less than or equal to 127"),
     ('version = 1\n[x.factor_group]\nfeed = 0', "[x].factor_group.feed: 0: Input should be greater than 0"),
     ('version = 1\n[x.factor_group]\nfed = 1', "[x].factor_group.fed: unknown field (did you mean 'feed'?)"),
     ('version = 1\n[envelope]\nspeed_mps = -2.0', "[envelope].speed_mps: -2.0: Input should be greater than 0"),

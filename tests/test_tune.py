@@ -41,14 +41,14 @@ def test_tuned_gains_meet_the_specification_at_1_ms(controller):
 
 # (a dcarc gains file's [gains], what its one-line error says after the file's name)
 BAD_GAINS = [
-    ("Ks = [1.0]", "[gains].Ks.1: [1.0]: Field required"),
+    ("Ks = [1.0]", "[gains].Ks[1]: [1.0]: Field required"),
     ("Ks = [1.0, 2.0, 3.0]", "[gains].Ks: [1.0, 2.0, 3.0]: Tuple should have at most 2 items"),
     ("Kz = 1", "[gains].Kz: unknown field (known: Lambda, Ks, Gamma"),
     ("K_epss = [1.0, 2.0]", "[gains].K_epss: unknown field (did you mean 'K_eps'?)"),
-    ("Lambda = [-1.0, 2.0]", "[gains].Lambda.0: -1.0: Input should be greater than 0"),
-    ("Lambda = [true, 2.0]", "[gains].Lambda.0: True: Input should be a valid number"),
+    ("Lambda = [-1.0, 2.0]", "[gains].Lambda[0]: -1.0: Input should be greater than 0"),
+    ("Lambda = [true, 2.0]", "[gains].Lambda[0]: True: Input should be a valid number"),
     ("sf_gain = inf", "[gains].sf_gain: inf: Input should be a finite number"),
-    ("Gamma = [-1, 0, 0, 0, 0, 0, 0, 0]", "[gains].Gamma.0: -1: Input should be greater than or equal to 0"),
+    ("Gamma = [-1, 0, 0, 0, 0, 0, 0, 0]", "[gains].Gamma[0]: -1: Input should be greater than or equal to 0"),
     ("theta_hat_0 = [0.1, 0.55, 0.2, 0.22, 0.1, 0.15, 0.0, 2.0]",
      "[gains].theta_hat_0.7: 2.0: should lie within [theta_min, theta_max] = [-1.0, 1.0] (dn_y, (12))"),
 ]
@@ -104,4 +104,4 @@ def test_a_bad_gains_file_on_the_command_line_is_one_line(tmp_path, capsys):
     assert main(["reference", "--gains", str(path), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    assert err.endswith(f"{path}: [gains].Ks.1: -36.0: Input should be greater than 0"), err
+    assert err.endswith(f"{path}: [gains].Ks[1]: -36.0: Input should be greater than 0"), err

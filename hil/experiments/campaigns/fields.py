@@ -14,7 +14,7 @@ from pydantic_core import PydanticCustomError
 from hil.config import BusConfig
 from hil.errors import BusError, ConfigError
 from hil.experiments.campaigns.cases import fault_specs
-from hil.schema import bad_value_message, spec, unknown_field_message
+from hil.schema import bad_value_message, key_of, spec, unknown_field_message
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 WHERE_KEYS = ("controller", "contour", "set", "period", "pipeline", "gains", "plant")
@@ -124,7 +124,7 @@ def problems(exc: ValidationError) -> str:
     for err in exc.errors():
         value, kind = err.get("input"), err["type"]
         loc = [*err["loc"], *(err.get("ctx") or {}).get("at", ())]
-        key = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in loc).lstrip(".")
+        key = key_of(loc)
         message = {"campaign": err["msg"], "missing": "missing",
                    "list_type": f"must be a list (e.g. [{value!r}]), not {type(value).__name__}",
                    "dict_type": f"must be a table, not {type(value).__name__}"}.get(kind)
