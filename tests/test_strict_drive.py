@@ -72,11 +72,33 @@ def test_a_drive_that_quick_stops_itself_is_detected_within_two_cycles(tmp_path)
     assert left_at is not None and 0 <= idx["stop"]["cycle"] - left_at["cycle"] <= 2, (idx["stop"], left_at)
 
 
+def lacking(tmp_path, *absent: str) -> str:
+    """A drive-1ms simulator without `absent`, both axes."""
+    sim = tmp_path / "lacking.toml"
+    body = f"absent_objects = {list(absent)!r}\n".replace("'", '"')
+    sim.write_text(f'version = 1\npreset = "drive-1ms"\n[x]\n{body}[y]\n{body}')
+    return str(sim)
+
+
+def test_a_run_without_the_optional_objects_completes_and_its_record_names_them(tmp_path):
+    """Realtime (so that the boot writes the monitors 0x1007 and 0x1400:05 too): every optional
+    object the master would write is absent; the run completes and indexes.json lists each, per
+    node, with CiA 301's abort code."""
+    writes = [o for o in OPTIONAL_OBJECTS if o not in ("0x6502", "0x1016")]  # 0x6502 is read; 0x1016 whole below
+    try:
+        idx = run_1ms(tmp_path, "realtime", duration=0.3, sim_drives=lacking(tmp_path, *writes))
+    except hilrun.RunError as exc:  # a VM's stall can trip the drives' SYNC timeout: not this test's subject
+        idx = exc.indexes
+        assert idx is not None and "QUICK STOP ACTIVE" in idx["stop"]["reason"], exc
+    missing = {(m["node"], m["object"], m["abort"]) for m in idx["drives_setup"]["missing"]}
+    assert missing == {(n, o, c) for n in (1, 2) for o, c in (("0x1019:00", "0x06020000"), ("0x60C2:01", "0x06020000"),
+                                                            ("0x60C2:02", "0x06020000"), ("0x1016:01", "0x06090011"),
+                                                            ("0x1400:05", "0x06090011"))}, missing
+
+
 @pytest.mark.parametrize("absent", OPTIONAL_OBJECTS)
 def test_a_boot_without_an_optional_object_succeeds_and_names_it(tmp_path, capsys, absent):
-    sim = tmp_path / "lacking.toml"
-    body = f'absent_objects = ["{absent}"]\n'
-    sim.write_text(f'version = 1\npreset = "drive-1ms"\n[x]\n{body}[y]\n{body}')
+    sim = lacking(tmp_path, absent)
     rc = main(["run", "--dry-run", "--mode", "realtime", "--drives", "drive-1ms", "--sim-drives", str(sim),
                "--profile", "classical", "--period", "0.001", "--out", str(tmp_path / "dry")])
     out = capsys.readouterr().out

@@ -473,6 +473,8 @@ def _collect(cfg: RunConfig, out: Path, busload, outcome: str = "completed", don
     indexes["drives_end"] = p_done.get("drive_states")
     # the master's own view of the end: every drive's TPDO confirmed it left OPERATION ENABLED
     indexes["drives_confirmed_disabled"] = c_done.get("confirmed_disabled")
+    # the boot's record: optional objects a drive lacks (with the abort), notes, how TPDOs are matched
+    indexes["drives_setup"] = c_done.get("setup")
     indexes["plant_counts"] = p_done.get("counts")  # the drives' simulator's counters (SYNCs missed, overtaken, ...)
     # where each role's cycle ran (C or Python) and, in C, its thread's share of its core
     indexes["loops"] = {"controller": c_done.get("loop"), "plant": p_done.get("loop")}
