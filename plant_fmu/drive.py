@@ -3,8 +3,10 @@ device control of each of its axes, and the drive's communication monitors. No b
 here: `plant.py` feeds it frames and the time they came (the drive's clock, in µs).
 
 What the drive is comes from its description (hil.drives.AxisDrive, one per axis): the values of
-0x6072, 0x6076, 0x60B2 and the factor group, its shortest SYNC period, and whether it watches the
-SYNC. The monitors, each reported once per episode as a `CommError` for the plant to send as EMCY
+0x6072, 0x6076, 0x60B2 and the factor group, its shortest SYNC period, whether it watches the
+SYNC, the optional objects it lacks (`absent_objects`), whether 0x2100 is the SYNC counter echo,
+and when a synchronous RPDO's controlword takes effect: at the next SYNC, the last one winning,
+as CiA 301 lets a real drive (`transitions = "at_sync"`), or as it comes (a lenient drive). The monitors, each reported once per episode as a `CommError` for the plant to send as EMCY
 and to answer with the reaction of 0x6007 (`react`):
 
 - RPDO deadline (CiA 301): 0x1400:05 ms after the last RPDO, from the first one on -> 0x8250;
