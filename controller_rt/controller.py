@@ -17,6 +17,7 @@ from hil.rt.setup import (
     GIL_SWITCH_S,
     format_setup,
     helpers_off_loop_cpu,
+    restore,
     setup_realtime,
 )
 from hil.telemetry.publisher import RoleTelemetry
@@ -156,6 +157,7 @@ class ControllerRole:
                 self.setup_report = format_setup(setup_realtime(priority=cfg.rt_priority or None,
                                                                 cpu=cfg.controller_cpu))
                 log.info("real-time setup:\n%s", self.setup_report)
+                interval = sys.getswitchinterval()
                 sys.setswitchinterval(GIL_SWITCH_S)
                 # SYNC k is due at t0 + k Ts; ticks missed in a stall are skipped, never sent in a burst
                 clock = (NaiveClock(cfg.period) if cfg.clock == "naive"
@@ -170,6 +172,10 @@ class ControllerRole:
                     else:
                         self.cyclic.run_realtime(clock, progress=progress)
                 finally:
+                    # a role in a process of its own ends with it; one in a test's process must
+                    # leave it as it found it (the gc on, the scheduler, the GIL's interval)
+                    restore()
+                    sys.setswitchinterval(interval)
                     self.master.start_heartbeat()
             else:
                 self.cyclic.run_lockstep(progress=progress)

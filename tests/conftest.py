@@ -1,8 +1,10 @@
 """What every test shares."""
 import fcntl
+import gc
 import json
 import os
 import signal
+import sys
 
 import pytest
 
@@ -50,3 +52,16 @@ def one_realtime_test_on_the_machine(request):
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also on a failure
         yield
 
+
+
+@pytest.fixture(autouse=True)
+def the_process_left_as_found():
+    """A test that runs a role in its own process (a ControllerRole, a Plant) leaves the process
+    as it found it: the garbage collector on, the scheduler and the CPUs, the GIL's switch
+    interval (hil.rt.setup.restore undoes what setup_realtime did)."""
+    def state():
+        return gc.isenabled(), os.sched_getscheduler(0), os.sched_getaffinity(0), sys.getswitchinterval()
+
+    before = state()
+    yield
+    assert state() == before, "the test left the process changed: (gc on, scheduler, CPUs, GIL interval)"
