@@ -127,6 +127,42 @@ class ControllerRole:
                 ax["objects"] = {f"0x{i:04X}:{s:02X}": v for (i, s), v in ax["objects"].items()}
         return report
 
+    def _run_native_realtime(self, loop: NativeMaster, progress) -> None:
+        try:
+            if self.cfg.pipeline:
+                loop.run_pipelined(progress=progress)
+            else:
+                loop.run_realtime(progress=progress)
+        finally:
+            self.setup_report = loop.setup_report
+            log.info("real-time setup of the loop's thread:\n%s", self.setup_report)
+            self.master.start_heartbeat()
+
+    def _run_python_realtime(self, loop: CyclicMaster, progress) -> None:
+        cfg = self.cfg
+        self.setup_report = format_setup(setup_realtime(priority=cfg.rt_priority or None, cpu=cfg.controller_cpu))
+        log.info("real-time setup:\n%s", self.setup_report)
+        interval = sys.getswitchinterval()
+        sys.setswitchinterval(GIL_SWITCH_S)
+        # SYNC k is due at t0 + k Ts; ticks missed in a stall are skipped, never sent in a burst
+        clock = (NaiveClock(cfg.period) if cfg.clock == "naive"
+                 else DeadlineClock(cfg.period, catch_up=cfg.clock == "catchup"))
+        # the loop sends the master's heartbeat itself (CyclicMaster._ticks): python-can's
+        # periodic-send thread would take this process's GIL from the loop, and if preempted on
+        # the plant's CPU while holding it, stall the loop for as long
+        self.master.stop_heartbeat()
+        try:
+            if cfg.pipeline:
+                loop.run_pipelined(clock, progress=progress)
+            else:
+                loop.run_realtime(clock, progress=progress)
+        finally:
+            # a role in a process of its own ends with it; one in a test's process must leave it
+            # as it found it (the gc on, the scheduler, the GIL's interval)
+            restore()
+            sys.setswitchinterval(interval)
+            self.master.start_heartbeat()
+
     def run(self, progress=None, on_enabled=None) -> None:
         cfg, bus = self.cfg, self.bus
         clean = booted = False
@@ -144,39 +180,9 @@ class ControllerRole:
             if self.bus_config.kernel_filters:
                 bus.set_filters(cs.controller_can_filters(self.profile))
             if cfg.mode == "realtime" and isinstance(self.cyclic, NativeMaster):  # the loop in C, cycle_in "c"
-                try:
-                    if cfg.pipeline:
-                        self.cyclic.run_pipelined(progress=progress)
-                    else:
-                        self.cyclic.run_realtime(progress=progress)
-                finally:
-                    self.setup_report = self.cyclic.setup_report
-                    log.info("real-time setup of the loop's thread:\n%s", self.setup_report)
-                    self.master.start_heartbeat()
-            elif cfg.mode == "realtime":
-                self.setup_report = format_setup(setup_realtime(priority=cfg.rt_priority or None,
-                                                                cpu=cfg.controller_cpu))
-                log.info("real-time setup:\n%s", self.setup_report)
-                interval = sys.getswitchinterval()
-                sys.setswitchinterval(GIL_SWITCH_S)
-                # SYNC k is due at t0 + k Ts; ticks missed in a stall are skipped, never sent in a burst
-                clock = (NaiveClock(cfg.period) if cfg.clock == "naive"
-                         else DeadlineClock(cfg.period, catch_up=cfg.clock == "catchup"))
-                # the loop sends the master's heartbeat itself (CyclicMaster._ticks): python-can's
-                # periodic-send thread would take this process's GIL from the loop, and if
-                # preempted on the plant's CPU while holding it, stall the loop for as long
-                self.master.stop_heartbeat()
-                try:
-                    if cfg.pipeline:
-                        self.cyclic.run_pipelined(clock, progress=progress)
-                    else:
-                        self.cyclic.run_realtime(clock, progress=progress)
-                finally:
-                    # a role in a process of its own ends with it; one in a test's process must
-                    # leave it as it found it (the gc on, the scheduler, the GIL's interval)
-                    restore()
-                    sys.setswitchinterval(interval)
-                    self.master.start_heartbeat()
+                self._run_native_realtime(self.cyclic, progress)
+            elif cfg.mode == "realtime" and isinstance(self.cyclic, CyclicMaster):
+                self._run_python_realtime(self.cyclic, progress)
             else:
                 self.cyclic.run_lockstep(progress=progress)
             clean = True

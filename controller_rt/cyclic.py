@@ -112,7 +112,7 @@ class CyclicMaster:
         self.last_k = -1  # cycle index of the last SYNC sent
         self.detections = Detections("controller")
         self._last_cmd = (0, 0)
-        self.last_emcy: dict[int, int] = {}  # node -> its last EMCY code, the most recent node last
+        self.last_emcy: dict[int, list[int]] = {}  # node -> its recent EMCY codes (master.note_emcy)
         self.counts = {"late_tpdo": 0, "stale_tpdo": 0, "emcy": 0, "overruns": 0, "unexpected": 0,
                        "skipped_ticks": 0}
         self.publish = publish  # telemetry push(row), never blocking; None for no telemetry

@@ -47,19 +47,21 @@ def state_of(statusword: int) -> str:
     return f"UNKNOWN (0x{statusword:04X})"
 
 
-def emcy_note(last_emcy: dict[int, int], node: int) -> str:
-    """", EMCY 0xCODE from node N" for a stop's message: the EMCY that came with the stopping
-    node's reaction, else the most recent of another node's ({node: code}, the most recent
-    last); "" where none came."""
+def emcy_note(last_emcy: dict[int, list[int]], node: int) -> str:
+    """", EMCY 0xA, 0xB from node N" for a stop's message: the stopping node's EMCY codes, the
+    most recent last (the reaction's own and what came around it, a late RPDO's 0x8200 say), else
+    those of the node heard from last; "" where none came."""
     if not last_emcy:
         return ""
     sender = node if node in last_emcy else next(reversed(last_emcy))
-    return f", EMCY 0x{last_emcy[sender]:04X} from node {sender}"
+    return f", EMCY {', '.join(f'0x{c:04X}' for c in last_emcy[sender])} from node {sender}"
 
 
-def note_emcy(last_emcy: dict[int, int], node: int, code: int) -> None:
-    last_emcy.pop(node, None)  # the most recent last
-    last_emcy[node] = code
+def note_emcy(last_emcy: dict[int, list[int]], node: int, code: int, keep: int = 4) -> None:
+    """Keep `code` as node's most recent EMCY (each code once, the last `keep`), and the node as
+    the one heard from last."""
+    codes = [c for c in last_emcy.pop(node, []) if c != code]
+    last_emcy[node] = [*codes[-(keep - 1):], code]
 
 
 CONFIRM_TIMEOUT_S = 0.5  # after a fault, how long the master repeats Shutdown until the drives confirm

@@ -149,7 +149,7 @@ class NativeMaster:
         self.end_confirmed: bool | None = None
         self._held_open = False  # the last row handed over was held
         self.cpu_share = 0.0
-        self.last_emcy: dict[int, int] = {}  # node -> its last EMCY code, the most recent node last
+        self.last_emcy: dict[int, list[int]] = {}  # node -> its recent EMCY codes (master.note_emcy)
         self._lib = _load()
         self._compiled = compile_law(core.law)
         self._k = self._compiled.constants(core.constants, limits_tuple(self.limits))

@@ -10,6 +10,7 @@ Why 0.5 ms and not 0.2: this test is about memory, and on a 2-core machine at 0.
 realtime roles leave the logger little CPU: its queue can hold hundreds of batches for the whole
 run, a slope of backlog, not of leak. At 0.5 ms the logger keeps up (0-1 batches queued) and the
 slope is that of what every role keeps."""
+import os
 from pathlib import Path
 
 import pytest
@@ -26,6 +27,8 @@ def _stopped_early(r: dict) -> bool:
 
 
 @pytest.mark.realtime
+@pytest.mark.skipif(os.geteuid() != 0, reason="a realtime minute holds its period beside other work only under "
+                                                "SCHED_FIFO, which needs root (make test runs as root in CI)")
 def test_a_minute_of_realtime_keeps_every_role_s_memory_flat(tmp_path):
     # The envelope may stop a run the shared host stalled: a stall of the controller or the plant
     # is integrated with the torque in force, as on a machine, and a long one runs the contour

@@ -67,7 +67,7 @@ def test_a_drive_that_quick_stops_itself_is_detected_within_two_cycles(tmp_path)
     assert "left OPERATION ENABLED" in reason and ("QUICK STOP ACTIVE" in reason or "SWITCH ON DISABLED" in reason)
     # the EMCY named is the one the stopping drive sent with its reaction (RPDO deadline or SYNC timeout)
     node = re.match(r"node (\d+) ", reason)
-    assert node and re.search(rf"EMCY 0x(8250|8100) from node {node[1]}\)", reason), reason
+    assert node and re.search(rf"EMCY [0-9A-Fx, ]*0x(8250|8100)[0-9A-Fx, ]* from node {node[1]}\)", reason), reason
     left_at = idx["faults"]["drives_disabled_at"]
     assert left_at is not None and 0 <= idx["stop"]["cycle"] - left_at["cycle"] <= 2, (idx["stop"], left_at)
 
