@@ -260,12 +260,14 @@ def _realtime(out: Path, cycles: int, telemetry: bool, pipeline: bool = True,
               port: int | None = None) -> tuple[dict, np.ndarray]:
     """`port`: the telemetry hub's; None asks the kernel for a free one."""
     from hil.experiments import run as hilrun
+    from hil.experiments.fidelity import fidelity_stale_cycles
     from hil.record import load_record
 
+    # a VM's stall is what the figures judge, not a reason to stop (as hil bench --fidelity)
     cfg = RunConfig(duration=cycles * PAPER_PERIOD_S, mode="realtime", rt_priority=80, controller_cpu=1, plant_cpu=0,
-                    pipeline=pipeline,
+                    pipeline=pipeline, envelope={"stale_cycles": fidelity_stale_cycles(PAPER_PERIOD_S)},
                     telemetry_hub=f"tcp/127.0.0.1:{port or free_port()}" if telemetry else None)
-    cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
+    cfg, busload = hilrun.prepare(cfg, BusConfig(), None)  # the bus hil run chooses: its cyclic paths in C
     idx = hilrun.run(cfg, out, busload)
     return idx, load_record(out / "controller.rec")
 
