@@ -129,6 +129,7 @@ class DriveMaster:
         self._heartbeat_task: can.broadcastmanager.CyclicSendTaskABC | None = None
         self.cycles_done = 0  # set by the cyclic path: the shutdown SYNC carries the next counter
         self.confirmed_disabled: bool | None = None
+        self.end_syncs = 0  # the SYNCs the end phase sent (`end_phase`)
         self._clear_notes()
 
     # -- what the boot found missing or left off: one log line each, and the run's record --------
@@ -517,6 +518,7 @@ class DriveMaster:
             for cob_id, data in self.profile.encode_rpdo(controlword, 0, 0):
                 self.bus.send(self.profile.message(cob_id, data))
             k += 1
+            self.end_syncs = k - self.cycles_done
             until = time.monotonic() + max(self.period, 0.002)
             while (left := until - time.monotonic()) > 0:
                 msg = self.bus.recv(left)

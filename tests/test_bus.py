@@ -283,11 +283,13 @@ def test_a_capture_decodes_into_the_recorded_counts_and_commands(tmp_path, profi
     writer.stop()
     rows, other = decode_capture(log, profile)
     rec = rig.role.cyclic.record()
-    # plus the end phase's two SYNCs: the first applies the last command, with the Shutdown right
-    # after it; the next applies the Shutdown, which its TPDOs confirm
-    assert rows.size == rec.size + 2
+    # plus the end phase's SYNCs, by the master's own count: the first applies the last command,
+    # with the Shutdown right after it; the next applies the Shutdown, which its TPDOs confirm
+    # (one more where a loaded host's TPDO came after the end phase's wait of 2 ms)
+    end = rig.role.master.end_syncs
+    assert end >= 2 and rows.size == rec.size + end
     for field in ("enc_x", "enc_y", "cmd_x", "cmd_y"):
-        np.testing.assert_array_equal(rows[field][:-2], rec[field], err_msg=field)
+        np.testing.assert_array_equal(rows[field][:rec.size], rec[field], err_msg=field)
     assert other["sdo"] > 0 and other["nmt"] > 0
     assert main(["decode", str(log), "--profile", profile, "--csv", str(tmp_path / "c.csv")]) == 0
     assert f"{rows.size} cycles" in capsys.readouterr().out

@@ -526,8 +526,26 @@ def write_benchmark_doc(md: list[str], args, where: Path = DOCS_BENCHMARKS) -> P
         "hil bench"
     head = [md[0], "", f"- machine: {_machine()}", f"- commit: {commit}", f"- command: `{command}`", ""]
     where.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(head + md[2:]) + "\n")
+    body = [_keep_figures(line, Path(getattr(args, "out", ".")), where, path.stem) for line in md[2:]]
+    path.write_text("\n".join(head + body) + "\n")
     return path
+
+
+def _keep_figures(line: str, out: Path, where: Path, stem: str) -> str:
+    """A figure the tables name (`![..](file)`, relative to the run's --out) goes beside the file,
+    as STEM-NAME.png, and the link with it: the run's folder is not part of the repository."""
+    import re
+    import shutil
+
+    m = re.fullmatch(r"!\[(.*)\]\((.+)\)", line.strip())
+    if not m:
+        return line
+    figure = out / m[2]
+    if not figure.is_file():
+        return f"({m[1]}: not drawn)"
+    kept = f"{stem}-{figure.name}"
+    shutil.copyfile(figure, where / kept)
+    return f"![{m[1]}]({kept})"
 
 
 def _machine() -> str:
