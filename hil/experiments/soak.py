@@ -198,7 +198,7 @@ def format_soak(r: dict) -> str:
              f"{(r.get('lost_samples') or {}).get('total')}; indexes.json equals `hil report` of the recording: "
              f"{r.get('indexes_match_report')}; verdict: "
              f"{'VALID' if (r.get('timing') or {}).get('valid') else 'INVALID ' + str((r.get('timing') or {}).get('invalid_reasons'))}",
-             "", "| t [min] | " + " | ".join(f"{x} RSS [MB] | {x} CPU [s]" for x in roles) + " | telemetry gaps |",
+             "", "| t [min] | " + " | ".join(f"{x} RSS [MB] | {x} CPU [s]" for x in roles) + " | the live monitor's gaps (a best-effort ring; the recording's losses are above) |",
              "|---|" + "---|---|" * len(roles) + "---|"]
     step = max(1, len(r["samples"]) // 12)
     for s in r["samples"][::step]:
