@@ -270,9 +270,10 @@ def _from_table(where: str, table: dict) -> DriveDescription:
     axes = {a: replace(getattr(base, a), **check(AxisDrive, table.pop(a, {}), where=where, section=f"[{a}]"))
             for a in ("x", "y")}
     for a, drive in axes.items():
-        if unknown := [o for o in drive.absent_objects if o.upper().replace("X", "x") not in OPTIONAL_OBJECTS]:
+        given, absent = drive.absent_objects, tuple(o.upper().replace("X", "x") for o in drive.absent_objects)
+        if unknown := [o for o, n in zip(given, absent) if n not in OPTIONAL_OBJECTS]:
             raise ConfigError(f"{where}: [{a}].absent_objects: {bad_value_message(unknown[0], 'should be one of ' + ', '.join(OPTIONAL_OBJECTS))}")
-        axes[a] = drive = replace(drive, absent_objects=tuple(o.upper().replace("X", "x") for o in drive.absent_objects))
+        axes[a] = drive = replace(drive, absent_objects=absent)
         if drive.sync_counter_echo and not MANUFACTURER_AREA[0] <= drive.sync_counter_echo <= MANUFACTURER_AREA[1]:
             raise ConfigError(f"{where}: [{a}].sync_counter_echo: 0x{drive.sync_counter_echo:X}: should be 0 (none) "
                               "or an index of the manufacturer-specific area 0x2000..0x5FFF (CiA 301)")
