@@ -6,6 +6,7 @@
 #include "gantry_model.h"
 
 #define GM_TWO_PI 6.283185307179586476925286766559
+#define GM_EXP_ZERO_BELOW (-745.2)
 
 GmKind gm_kind(unsigned int vr)
 {
@@ -135,8 +136,10 @@ static double axis_acc(const AxisCoef *c, double q, double qd)
         double level = c->a;
         double sm;
         if (c->s != 0.0) {
-            const double r = qd * c->inv_vs;
-            level += c->s * exp(-r * r);
+            /* exp(x) rounds to +0 below ln(2^-1075) = -745.133...: the same 0 without libm's
+             * underflow path (errno, a slow call), which fast axes would take at every stage */
+            const double r = qd * c->inv_vs, x = -r * r;
+            level += c->s * (x < GM_EXP_ZERO_BELOW ? 0.0 : exp(x));
         }
         if (c->inv_veps > 0.0) sm = tanh(qd * c->inv_veps);
         else sm = (qd > 0.0) ? 1.0 : ((qd < 0.0) ? -1.0 : 0.0);
