@@ -82,16 +82,22 @@ def _parts(tp) -> tuple:
     return typing.get_args(tp) if typing.get_origin(tp) in (typing.Union, types.UnionType) else (tp,)
 
 
+@functools.cache
+def _hints(schema) -> dict:
+    """A dataclass's field types, resolved once (its annotations are strings to evaluate)."""
+    return typing.get_type_hints(schema)
+
+
 def _known(schema, loc: tuple) -> list[str]:
     """The field names of the (nested) dataclass at `loc`."""
     for name in loc:
-        schema = next(t for t in _parts(typing.get_type_hints(schema)[name]) if is_dataclass(t))
+        schema = next(t for t in _parts(_hints(schema)[name]) if is_dataclass(t))
     return [f.name for f in fields(schema)]
 
 
 def _tuples(schema, data: dict) -> dict:
     """JSON and TOML have no tuples: a list where the field is a tuple (or None) is taken as one."""
-    hints = typing.get_type_hints(schema)
+    hints = _hints(schema)
     return {k: tuple(v) if isinstance(v, list) and any(typing.get_origin(t) is tuple for t in _parts(hints.get(k)))
             else v for k, v in data.items()}
 

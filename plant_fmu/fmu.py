@@ -39,6 +39,7 @@ _P, _U32P, _I = ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint32), ctypes.c_int
 _D, _DP, _SZ, _B = ctypes.c_double, ctypes.POINTER(ctypes.c_double), ctypes.c_size_t, ctypes.c_bool
 _PROTOTYPES = {
     "fmi2SetupExperiment": (_P, _I, _D, _D, _I, _D),
+    "fmi2Reset": (_P,),
     "fmi2EnterInitializationMode": (_P,),
     "fmi2ExitInitializationMode": (_P,),
     "fmi2SetReal": (_P, _U32P, _SZ, _DP),
@@ -48,6 +49,7 @@ _PROTOTYPES = {
     "fmi2SetBoolean": (_P, _U32P, _SZ, ctypes.POINTER(ctypes.c_int32)),
     "fmi2DoStep": (_P, _D, _D, _I),
     "fmi3EnterInitializationMode": (_P, _B, _D, _D, _B, _D),
+    "fmi3Reset": (_P,),
     "fmi3ExitInitializationMode": (_P,),
     "fmi3SetFloat64": (_P, _U32P, _SZ, _DP, _SZ),
     "fmi3GetFloat64": (_P, _U32P, _SZ, _DP, _SZ),
@@ -57,12 +59,16 @@ _PROTOTYPES = {
     "fmi3DoStep": (_P, _D, _D, _B, ctypes.POINTER(_B), ctypes.POINTER(_B), ctypes.POINTER(_B), _DP),
 }
 
+_OPTIONAL = ("fmi2Reset", "fmi3Reset")  # only GantryFMU.restart calls them
+
 
 def _bind(dll, prefix: str) -> dict:
     """Our own ctypes function objects for the FMI functions of `prefix` in the FMU's library."""
     out = {}
     for name, argtypes in _PROTOTYPES.items():
         if name.startswith(prefix):
+            if name in _OPTIONAL and not hasattr(dll, name):
+                continue
             address = ctypes.cast(getattr(dll, name), ctypes.c_void_p).value
             out[name] = ctypes.CFUNCTYPE(ctypes.c_int, *argtypes)(address)
     return out
@@ -263,6 +269,30 @@ class GantryFMU:
             self._initialized = True
             self._check("fmi3ExitInitializationMode",
                         self._fn["fmi3ExitInitializationMode"](self._c))
+
+    def restart(self, parameters: dict[str, float] | None = None, start_time: float = 0.0) -> None:
+        """The instance as a new one with these parameters would be (fmi2Reset / fmi3Reset, then
+        initialized again), without extracting and loading the FMU again: a campaign's worker
+        runs case after case on one instance."""
+        if self._closed_flag:
+            _closed()
+        parameters = dict(parameters or {})
+        for name in parameters:
+            self._parameter_variable(name)
+        v2 = self.fmi_version == "2.0"
+        reset = "fmi2Reset" if v2 else "fmi3Reset"
+        if reset not in self._fn:
+            raise FMUError(f"{self.path}: the FMU's library has no {reset}")
+        self._check(reset, self._fn[reset](self._c))
+        self._in_step = self._initialized = False
+        self.time = float(start_time)
+        if v2:
+            self._check("fmi2SetupExperiment",
+                        self._fn["fmi2SetupExperiment"](self._c, 0, 0.0, self.time, 0, 0.0))
+        for name, value in parameters.items():
+            self.set_parameter(name, value)
+        self._initialize()
+        self._in_step = True
 
     def _log_text(self) -> str:
         return "; ".join(self._log) if self._log else "(no log message)"

@@ -15,7 +15,7 @@ from hil.can.schedule import torque_to_volts
 from hil.cli import main
 from hil.config import RunConfig
 from hil.drives import PRESETS
-from hil.experiments.reference import Interrupted, run_reference, stream_reference
+from hil.experiments.reference import FMUPool, Interrupted, run_reference, stream_reference
 from hil.record import CYCLE_DTYPE, RecordWriter, load_cycles
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -175,6 +175,28 @@ def test_the_c_loop_gives_the_python_loops_rows_bit_for_bit(monkeypatch, pipelin
     assert native.size == python.size == 11_000
     for name in CYCLE_DTYPE.names:
         assert np.array_equal(native[name], python[name], equal_nan=True), name
+
+
+@pytest.mark.parametrize("fmi_version", [2, 3])
+def test_an_fmu_restarted_for_the_next_case_gives_a_new_instance_s_rows_bit_for_bit(fmi_version):
+    """A campaign worker runs case after case on one FMU instance (FMUPool: fmi2Reset or fmi3Reset,
+    then the case's parameters): each case's rows are those of a new instance, to the bit,
+    whatever ran on it before, a heavier plant with other parameters included."""
+    light = RunConfig(controller="dcarc", contour="circle", set=3, duration=0.5, fmi_version=fmi_version)
+    heavy = RunConfig(controller="pid", contour="ellipse", set=2, duration=0.5, fmi_version=fmi_version,
+                      plant_parameters={"M_x": 0.2, "B_y": 0.9, "payload_kg": 3.0})
+    alone = {"light": run_reference(light), "heavy": run_reference(heavy)}
+    pool = FMUPool()
+    try:
+        shared = [(name, run_reference(cfg, fmus=pool)) for name, cfg in
+                  (("light", light), ("heavy", heavy), ("light", light))]
+        assert len(pool) == 1  # one instance served all three
+    finally:
+        pool.close()
+    for name, rows in shared:
+        assert rows.size == 2500
+        for field in CYCLE_DTYPE.names:
+            assert np.array_equal(rows[field], alone[name][field], equal_nan=True), (name, field)
 
 
 def test_the_reference_bench_and_its_benchmark_file(tmp_path):

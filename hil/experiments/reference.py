@@ -32,7 +32,7 @@ from hil.indexes import IndexAccumulator, compute_indexes
 from hil.native import NativeBuildError
 from hil.record import CHUNK_ROWS, CYCLE_DTYPE, CycleRow, RecordWriter, save_cycles
 from plant_fmu.build import resolve_fmu
-from plant_fmu.fmu import GantryFMU
+from plant_fmu.fmu import FMUError, GantryFMU
 
 log = logging.getLogger(__name__)
 
@@ -46,12 +46,56 @@ class Interrupted(Exception):
         self.cycles, self.indexes = cycles, indexes
 
 
+class FMUPool:
+    """One open GantryFMU per FMU file, restarted (fmi2Reset) for each case: a campaign worker's
+    cases share it instead of extracting and loading the FMU each time. A case that fails with it
+    open closes it, so the next case starts from a new instance."""
+
+    def __init__(self):
+        self._open: dict[str, GantryFMU] = {}
+
+    @contextlib.contextmanager
+    def instance(self, path, parameters: dict) -> Iterator[GantryFMU]:
+        key = str(path)
+        fmu = self._open.pop(key, None)
+        if fmu is not None:
+            try:
+                fmu.restart(parameters)
+            except FMUError:
+                fmu.close()
+                fmu = None
+        if fmu is None:
+            fmu = GantryFMU(path, parameters=parameters)
+        try:
+            yield fmu
+        except BaseException:
+            fmu.close()
+            raise
+        self._open[key] = fmu
+
+    def __len__(self) -> int:
+        """The instances kept open."""
+        return len(self._open)
+
+    def close(self) -> None:
+        for fmu in self._open.values():
+            fmu.close()
+        self._open.clear()
+
+
+def _plant(cfg: RunConfig, params: dict, fmus: FMUPool | None):
+    """The case's FMU: the pool's, restarted, or a new instance closed at the end."""
+    return fmus.instance(resolve_fmu(cfg), params) if fmus is not None else GantryFMU(resolve_fmu(cfg), parameters=params)
+
+
 def iter_reference(cfg: RunConfig, progress: Callable[[int], None] | None = None,
-                   progress_every: int = 2500, chunk_rows: int = CHUNK_ROWS) -> Iterator[np.ndarray]:
+                   progress_every: int = 2500, chunk_rows: int = CHUNK_ROWS,
+                   fmus: FMUPool | None = None) -> Iterator[np.ndarray]:
     """One case, as chunks of the per-cycle record (CYCLE_DTYPE), for as long as the case runs
     (duration inf: until Ctrl-C). On Ctrl-C the last, partial chunk comes out, then the
     KeyboardInterrupt. The loop runs in C (reference.c) with the compiled law; where that cannot
-    be built (no C compiler, no numba), the same loop in Python, with the same rows."""
+    be built (no C compiler, no numba), the same loop in Python, with the same rows. With `fmus`
+    the FMU instance comes from that pool and goes back to it."""
     cfg.validate()
     core = ControllerCore(cfg.controller, cfg.contour, cfg.period, units=cfg.drive_description().axes,
                           gain_scale=cfg.gain_scale, gains=load_run_gains(cfg))
@@ -63,7 +107,7 @@ def iter_reference(cfg: RunConfig, progress: Callable[[int], None] | None = None
         log.warning("reference: the loop runs in Python (its C loop is not available: %s)", exc)
         native = None
     loop = _chunks_native if native is not None else _chunks_python
-    yield from loop(cfg, core, native, progress, progress_every, chunk_rows)
+    yield from loop(cfg, core, native, progress, progress_every, chunk_rows, fmus)
 
 
 def _plant_side(cfg: RunConfig):
@@ -74,12 +118,12 @@ def _plant_side(cfg: RunConfig):
     return params, to_fmu, cfg.experiment_set.disturbance
 
 
-def _chunks_native(cfg, core, native, progress, progress_every, chunk_rows) -> Iterator[np.ndarray]:
+def _chunks_native(cfg, core, native, progress, progress_every, chunk_rows, fmus=None) -> Iterator[np.ndarray]:
     n = cfg.cycles
     params, _, _ = _plant_side(cfg)
     chunk_rows = max(chunk_rows, progress_every)  # a C call per chunk: fewer, longer ones
     done = 0
-    with GantryFMU(resolve_fmu(cfg), parameters=params) as fmu:
+    with _plant(cfg, params, fmus) as fmu:
         native.start(cfg, fmu, params)
         while n is None or done < n:
             rows = native.run(fmu, done, chunk_rows if n is None else min(chunk_rows, n - done))
@@ -89,14 +133,14 @@ def _chunks_native(cfg, core, native, progress, progress_every, chunk_rows) -> I
                 progress(rows.size)
 
 
-def _chunks_python(cfg, core, native, progress, progress_every, chunk_rows) -> Iterator[np.ndarray]:
+def _chunks_python(cfg, core, native, progress, progress_every, chunk_rows, fmus=None) -> Iterator[np.ndarray]:
     n, Ts = cfg.cycles, cfg.period
     params, to_fmu, disturbance = _plant_side(cfg)
     rows = np.zeros(chunk_rows, CYCLE_DTYPE)
     i = 0
     # commands in flight: one period on the bus, two when the realtime loop is pipelined
     in_flight = [(0, 0)] * (2 if cfg.pipeline else 1)
-    with GantryFMU(resolve_fmu(cfg), parameters=params) as fmu:
+    with _plant(cfg, params, fmus) as fmu:
         try:
             for k in itertools.count() if n is None else range(n):
                 enc_x, enc_y, x, y, vx, vy, fx, fy = fmu.read()
@@ -128,11 +172,11 @@ def _chunks_python(cfg, core, native, progress, progress_every, chunk_rows) -> I
 
 
 def run_reference(cfg: RunConfig, progress: Callable[[int], None] | None = None,
-                  progress_every: int = 2500) -> np.ndarray:
+                  progress_every: int = 2500, fmus: FMUPool | None = None) -> np.ndarray:
     """One case of finite duration, its whole per-cycle record (CYCLE_DTYPE) in memory."""
     if cfg.cycles is None:
         raise ConfigError("duration: a run with no end cannot be held in memory; write it with stream_reference")
-    chunks = list(iter_reference(cfg, progress, progress_every))
+    chunks = list(iter_reference(cfg, progress, progress_every, fmus=fmus))
     return np.concatenate(chunks) if chunks else np.zeros(0, CYCLE_DTYPE)
 
 

@@ -20,6 +20,19 @@ def _worker_address() -> str | None:
         return None
 
 
+_FMUS = None
+
+
+def _fmus():
+    """The worker process's FMU instances, kept from case to case (hil.experiments.reference.FMUPool)."""
+    global _FMUS
+    if _FMUS is None:
+        from hil.experiments.reference import FMUPool
+
+        _FMUS = FMUPool()
+    return _FMUS
+
+
 def run_case(spec: dict) -> dict:
     """One case: the in-process reference (default) or `hil run` over a bus. Never raises for a
     failure of the case itself: the outcome says "failed" with the error, so one bad case does not
@@ -38,7 +51,7 @@ def run_case(spec: dict) -> dict:
             from hil.experiments.reference import run_reference
             from hil.indexes import compute_indexes
 
-            cycles = run_reference(cfg)
+            cycles = run_reference(cfg, fmus=_fmus())
             out["indexes"] = compute_indexes(cycles, cfg.contour)
             n = spec.get("trace_decimation") or 0
             if n:
