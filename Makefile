@@ -7,17 +7,21 @@ OUT ?= results/paper
 .PHONY: setup paper test test-fast clean
 
 # the paper needs the core, its figures (plots) and its matrix engine (campaign); the tests need
-# every extra (pyproject.toml says what each brings)
+# every extra (pyproject.toml says what each brings). --no-compile: a module's bytecode is written
+# when it is first imported, so the venv holds it for what the bench imports, not for every module
+# of every package. fmpy declares the cmake wheel for its own build helper; the FMU build runs the
+# system's cmake (scripts/install-deps), so the paper's venv goes without it.
 $(VENV)/.installed-paper: pyproject.toml
 	scripts/install-deps paper
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[plots,campaign]'
+	$(PY) -m pip install --quiet --no-compile -e '.[plots,campaign]'
+	$(PY) -m pip uninstall --quiet --yes cmake
 	$(VENV)/bin/hil build --quiet
 	touch $@
 
 $(VENV)/.installed-test: $(VENV)/.installed-paper
-	$(PY) -m pip install --quiet -e '.[plots,campaign,views,test]'
+	$(PY) -m pip install --quiet --no-compile -e '.[plots,campaign,parquet,views,test]'
 	touch $@
 
 setup: $(VENV)/.installed-test

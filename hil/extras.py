@@ -1,7 +1,7 @@
 """The install's optional parts (pyproject.toml's extras) and the commands that need them.
 
 The roles and `hil run`'s figures of merit need only the core dependencies. PNG figures need
-`plots`, live views `views`, campaigns `campaign`: a command that needs a missing one says so in
+`plots`, live views `views`, campaigns `campaign` (and their table as Parquet `parquet`): a command that needs a missing one says so in
 one line, with the command that installs it, instead of an ImportError's traceback.
 """
 from __future__ import annotations
@@ -14,7 +14,8 @@ from hil.errors import MissingExtra
 EXTRAS = {
     "plots": ("matplotlib",),
     "views": ("rerun", "foxglove", "websockets"),
-    "campaign": ("dask", "distributed", "pyarrow"),
+    "campaign": ("dask", "distributed"),
+    "parquet": ("pyarrow",),
 }
 
 

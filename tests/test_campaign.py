@@ -27,6 +27,7 @@ from hil.errors import ConfigError
 from hil.experiments.campaigns.criteria import compile_expr, evaluate, index_columns
 from hil.experiments.campaigns.report import rerun_argv
 from hil.experiments.campaigns.schema import FMU_PARAMETERS, load_campaign, plan
+from hil.experiments.campaigns.store import write_table
 
 BIN = Path(sys.executable).parent
 VOLATILE = {"wall_s", "worker", "host"}  # where and how long a case ran: the only columns allowed to differ
@@ -457,3 +458,19 @@ def test_a_fault_sweep_runs_each_fault_as_a_case(tmp_path):
     assert stopped["outcome"] == "fault" and stopped["faults"]["faults"][0]["detected"]
     both = recs["drop:frames=TPDO,at=0.1,burst=3 + payload_step:at=0.15,kg=3"]["indexes"]
     assert both["outcome"] == "completed" and [f["kind"] for f in both["faults"]["faults"]] == ["drop", "payload_step"]
+
+
+def test_the_table_is_the_same_as_csv_and_as_parquet_and_csv_alone_without_pyarrow(tmp_path, monkeypatch):
+    rows = [{"id": "a", "set": 1, "ec": 0.5, "ok": True, "error": None},
+            {"id": "b", "set": 2, "ec": None, "ok": False, "error": 'a "quoted", with a comma'},
+            {"id": "c", "set": 3, "ec": 0.1 + 0.2, "ok": True, "error": None}]
+    assert write_table(tmp_path, rows) == [tmp_path / "table.csv", tmp_path / "table.parquet"]
+    parquet = pq.read_table(tmp_path / "table.parquet").to_pylist()
+    csv = pacsv.read_csv(tmp_path / "table.csv",
+                         convert_options=pacsv.ConvertOptions(strings_can_be_null=True)).to_pylist()
+    assert parquet == csv == rows  # floats in repr: 0.30000000000000004 comes back as it went
+    monkeypatch.setitem(sys.modules, "pyarrow", None)  # what an absent package looks like to an import
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    assert write_table(alone, rows) == [alone / "table.csv"] and not (alone / "table.parquet").exists()
+    assert (alone / "table.csv").read_bytes() == (tmp_path / "table.csv").read_bytes()

@@ -3,7 +3,7 @@
 The file crosses axes (controller, contour, set, period, gains, pipeline, plant variants), draws
 random plants within the paper's bounds (38), and states pass/fail criteria over the indexes; its
 schema is in hil/experiments/campaigns/schema.py and docs/campaign.md. Results: one JSON per
-case under DIR/cases/ (written as each finishes), DIR/table.parquet and table.csv (one row per
+case under DIR/cases/ (written as each finishes), DIR/table.csv and, with the 'parquet' extra, table.parquet (one row per
 case), DIR/summary.md (criteria, worst cases, the command that reruns a case alone), and
 DIR/distributions.png (sensitivity.png with draws).
 
@@ -15,6 +15,8 @@ import argparse
 import shlex
 import sys
 from pathlib import Path
+
+from hil.extras import has
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,7 +62,8 @@ def run(args) -> int:
     t = result.timing
     for c in result.criteria:
         print(f"{c.verdict:8s} {c.name}: {c.passed}/{c.evaluated} pass")
-    print(f"{len(result.rows)} of {len(cases)} cases in {Path(args.out) / 'table.parquet'} "
+    parquet = "" if has("parquet") else " (no table.parquet: the 'parquet' extra is not installed, pip install -e '.[parquet]')"
+    print(f"{len(result.rows)} of {len(cases)} cases in {Path(args.out) / 'table.csv'}{parquet} "
           f"({len(result.failed)} failed; ran {t['ran']} in {t['wall_s']:.1f} s, {t['skipped']} were done) "
           f"-> {Path(args.out) / 'summary.md'}")
     return 0 if result.ok else 1

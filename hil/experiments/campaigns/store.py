@@ -1,9 +1,12 @@
 """Where a campaign keeps its results: one small JSON per finished case under DIR/cases/, written
 atomically (a temporary file renamed into place), so a case is either there whole or not at all.
-The table (DIR/table.parquet, DIR/table.csv) is rebuilt from those files, one row per case of the
-plan, so a case computed twice (a worker lost after finishing) is still one row."""
+The table (DIR/table.csv, and DIR/table.parquet with the 'parquet' extra) is rebuilt from those
+files, one row per case of the plan, so a case computed twice (a worker lost after finishing) is
+still one row."""
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import os
@@ -14,6 +17,7 @@ import numpy as np
 
 from hil.experiments.campaigns.criteria import flatten
 from hil.experiments.campaigns.schema import Case
+from hil.extras import has
 
 PARAM_COLUMNS = ("controller", "contour", "set", "period", "gains", "gain_scale", "pipeline", "plant",
                  "plant_index", "seed")
@@ -122,27 +126,34 @@ def table_rows(cases: list[Case], store: CaseStore) -> list[dict]:
     return [{c: r.get(c) for c in order} for r in rows]
 
 
-def write_table(out: Path, rows: list[dict]) -> list[Path]:
-    import pyarrow as pa
-    import pyarrow.csv as pacsv
-    import pyarrow.parquet as pq
+def _column(values: list) -> list:
+    """A column's values as the table holds them: a numeric column with a float in it all float."""
+    if any(isinstance(v, float) for v in values) and all(isinstance(v, (int, float)) or v is None
+                                                       for v in values if not isinstance(v, bool)):
+        return [None if v is None else float(v) for v in values]
+    return values
 
+
+def write_table(out: Path, rows: list[dict]) -> list[Path]:
+    """table.csv (the standard library's csv: an empty field for a missing value) and, where the
+    'parquet' extra is installed, table.parquet with the same columns; the paths written."""
     if not rows:
         return []
     cols = list(rows[0])
-    data = {}
-    for c in cols:
-        values = [r[c] for r in rows]
-        if any(isinstance(v, float) for v in values) and all(isinstance(v, (int, float)) or v is None
-                                                               for v in values if not isinstance(v, bool)):
-            values = [None if v is None else float(v) for v in values]
-        data[c] = values
-    table = pa.table(data)
-    paths = [out / "table.parquet", out / "table.csv"]
-    tmp = out / ".table.parquet.tmp"
-    pq.write_table(table, tmp)
-    tmp.replace(paths[0])
-    tmp = out / ".table.csv.tmp"
-    pacsv.write_csv(table, tmp)
-    tmp.replace(paths[1])
+    data = {c: _column([r[c] for r in rows]) for c in cols}
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(cols)
+    for i in range(len(rows)):
+        writer.writerow(["" if data[c][i] is None else data[c][i] for c in cols])
+    paths = [out / "table.csv"]
+    atomic_write(paths[0], text.getvalue().encode())
+    if has("parquet"):
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        tmp = out / ".table.parquet.tmp"
+        pq.write_table(pa.table(data), tmp)
+        tmp.replace(out / "table.parquet")
+        paths.append(out / "table.parquet")
     return paths
