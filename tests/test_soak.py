@@ -30,12 +30,11 @@ def _stopped_early(r: dict) -> bool:
 @pytest.mark.skipif(os.geteuid() != 0, reason="a realtime minute holds its period beside other work only under "
                                                 "SCHED_FIFO, which needs root (make test runs as root in CI)")
 def test_a_minute_of_realtime_keeps_every_role_s_memory_flat(tmp_path):
-    # The envelope may stop a run the shared host stalled: a stall of the controller or the plant
-    # is integrated with the torque in force, as on a machine, and a long one runs the contour
-    # error past the envelope's millimetre. Memory is this test's subject, and
-    # the slopes are those of the samples before the stop, so a stop after 30 of the 60 s (15 s of
-    # slope) still counts; a stop before that is run once more. The envelope stays: a gantry run
-    # away on held commands is not a state whose memory this test is about.
+    # The soak's envelope leaves the contour and following errors out of reach: a stall of the
+    # shared host, integrated with the torque in force as on a machine, is the verdict's to name.
+    # Its travel and speed limits stay, so a run that goes away still ends; the slopes are those of
+    # the samples before such a stop, and a stop before 30 of the 60 s (15 s of slope) is run once
+    # more.
     def minute(out):
         return soak(out, minutes=1.0, every_s=2.0, after_s=15.0, period=5e-4)
 

@@ -119,6 +119,10 @@ def logger_growth_mb_per_min(memory: list | None, after_s: float, idle_queue: in
     return float(np.polyfit(t / 60.0, rss, 1)[0])
 
 
+# the communication-loss stop at 0.5 s without a fresh TPDO, the contour and following errors out of reach
+SOAK_ENVELOPE = {"stale_cycles": 2500, "contour_error_m": 0.05, "following_error_m": 0.05}
+
+
 def soak(out: Path, minutes: float = 30.0, bus: BusConfig | None = None, port: int | None = None,
          every_s: float = SAMPLE_EVERY_S, after_s: float = 60.0, console=None, monitor: bool = True,
          period: float = 2e-4) -> dict:
@@ -126,9 +130,11 @@ def soak(out: Path, minutes: float = 30.0, bus: BusConfig | None = None, port: i
     out = Path(out)
     cfg = RunConfig(controller="dcarc", contour="circle", set=1, duration=minutes * 60.0, mode="realtime", period=period,
                     rt_priority=80, controller_cpu=1, plant_cpu=0, telemetry_hub=f"tcp/127.0.0.1:{port or free_port()}",
-                    # a soak measures the bench's memory over hours: a 5 ms stall of this shared
-                    # VM (25 cycles without a TPDO) must not end it
-                    envelope={"stale_cycles": 2500})
+                    # a soak measures memory, loss and the verdict over half an hour: a stall of
+                    # the host (the torque in force integrated for its length) is the verdict's to
+                    # name, not a reason to end the run. The travel and speed limits stay: they
+                    # stop a run that goes away, whatever the cause.
+                    envelope=SOAK_ENVELOPE)
     cfg, busload = hilrun.prepare(cfg, BusConfig(), bus)
     cfg.run_id = cfg.run_id or hilrun.make_run_id(cfg)
     sampler = Sampler(cfg, every_s, monitor)
