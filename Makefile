@@ -20,8 +20,11 @@ $(VENV)/.installed-paper: pyproject.toml
 	$(VENV)/bin/hil build --quiet
 	touch $@
 
+# the tests start hundreds of processes: every module's bytecode is written once here, also where
+# PYTHONDONTWRITEBYTECODE would keep each process compiling what it imports
 $(VENV)/.installed-test: $(VENV)/.installed-paper
-	$(PY) -m pip install --quiet --no-compile -e '.[plots,campaign,parquet,views,test]'
+	$(PY) -m pip install --quiet -e '.[plots,campaign,parquet,views,test]'
+	$(PY) -m compileall -q -j 0 $(VENV)/lib
 	touch $@
 
 setup: $(VENV)/.installed-test

@@ -2,6 +2,7 @@
 package installed (the FMU is built into its own cache on first use)."""
 from __future__ import annotations
 
+import atexit
 import os
 import socket
 import time
@@ -30,6 +31,7 @@ def _fmus():
         from hil.experiments.reference import FMUPool
 
         _FMUS = FMUPool()
+        atexit.register(_FMUS.close)  # the extracted FMUs go with the worker
     return _FMUS
 
 
