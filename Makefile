@@ -10,13 +10,14 @@ OUT ?= results/paper
 # every extra (pyproject.toml says what each brings). --no-compile: a module's bytecode is written
 # when it is first imported, so the venv holds it for what the bench imports, not for every module
 # of every package. fmpy declares the cmake wheel for its own build helper; the FMU build runs the
-# system's cmake (scripts/install-deps), so the paper's venv goes without it.
+# system's cmake (scripts/install-deps), and nothing of the bench imports setuptools at run time
+# (pip builds the editable install in an isolated environment), so the paper's venv goes without.
 $(VENV)/.installed-paper: pyproject.toml
 	scripts/install-deps paper
 	python3 -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet --no-compile --upgrade pip
 	$(PY) -m pip install --quiet --no-compile -e '.[plots,campaign]'
-	$(PY) -m pip uninstall --quiet --yes cmake
+	$(PY) -m pip uninstall --quiet --yes cmake setuptools
 	$(VENV)/bin/hil build --quiet
 	touch $@
 
