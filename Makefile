@@ -9,16 +9,16 @@ OUT ?= results/paper
 # the paper needs the core, its figures (plots) and its matrix engine (campaign); the tests need
 # every extra (pyproject.toml says what each brings). --no-compile: a module's bytecode is written
 # when it is first imported, so the venv holds it for what the bench imports, not for every module
-# of every package (nor for pip's own, -B). fmpy declares the cmake wheel for its own build helper;
-# the FMU build runs the system's cmake (scripts/install-deps), and nothing of the bench imports
-# setuptools at run time (pip builds the editable install in an isolated environment), so the
-# paper's venv goes without both.
+# of every package, nor for pip's own (PYTHONDONTWRITEBYTECODE reaches pip's build subprocesses).
+# fmpy declares the cmake wheel for its own build helper; the FMU build runs the system's cmake
+# (scripts/install-deps), and nothing of the bench imports setuptools at run time (pip builds the
+# editable install in an isolated environment), so the paper's venv goes without both.
 $(VENV)/.installed-paper: pyproject.toml
 	scripts/install-deps paper
 	python3 -m venv $(VENV)
-	$(PY) -B -m pip install --quiet --no-compile --upgrade pip
-	$(PY) -B -m pip install --quiet --no-compile -e '.[plots,campaign]'
-	$(PY) -B -m pip uninstall --quiet --yes cmake setuptools
+	PYTHONDONTWRITEBYTECODE=1 $(PY) -m pip install --quiet --no-compile --upgrade pip
+	PYTHONDONTWRITEBYTECODE=1 $(PY) -m pip install --quiet --no-compile -e '.[plots,campaign]'
+	PYTHONDONTWRITEBYTECODE=1 $(PY) -m pip uninstall --quiet --yes cmake setuptools
 	$(VENV)/bin/hil build --quiet
 	touch $@
 
