@@ -4,8 +4,9 @@ from __future__ import annotations
 import argparse
 import logging
 
+from hil.command import exit_now
 from hil.errors import HilError
-from hil.role import add_common_arguments, emit, exit_now, run_role
+from hil.role import add_common_arguments, emit, run_role
 
 log = logging.getLogger("hil.controller")
 

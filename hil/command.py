@@ -6,6 +6,8 @@ Ctrl-C exits 130. Anything else is a bug: Python prints its traceback and exits 
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
 from collections.abc import Callable
 
@@ -29,3 +31,12 @@ def module_main(prog: str, description: str, add_arguments: Callable, run: Calla
     parser = argparse.ArgumentParser(prog=prog, description=description)
     add_arguments(parser)
     return call(prog, run, parser.parse_args(argv))
+
+
+def exit_now(code: int) -> None:
+    """Leave without the interpreter's teardown (slow with zenoh and numpy loaded), for a process
+    a supervisor waits for: by then its files are written and closed, its bus and session too."""
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -26,6 +26,17 @@ def pyplot():
 
 
 COLORS = {"pid": "tab:red", "arc": "tab:blue", "dcarc": "tab:green"}
+
+# Fixed margins rather than tight_layout, which measures every tick label of every panel (half of
+# a run's figure time): the labels here are of known length.
+MARGINS = {"left": 0.14, "right": 0.97, "bottom": 0.09, "top": 0.94}
+
+
+def _margins(fig, left_in: float = 0.75, bottom_in: float = 0.5, top_in: float = 0.35) -> dict:
+    """subplots_adjust's fractions for margins given in inches, on a figure of any height."""
+    w, h = fig.get_size_inches()
+    return {"left": left_in / w, "right": 1 - 0.15 / w, "bottom": bottom_in / h, "top": 1 - top_in / h,
+            "hspace": 0.15}
 LABELS = {"pid": "C1 PID", "arc": "C2 ARC", "dcarc": "C3 DCARC"}
 
 
@@ -50,7 +61,7 @@ def contour_xy(path: Path, contour: str, traces: dict[str, dict], magnify: float
     ax.set_ylabel("y [m]")
     ax.set_title(title or f"{contour}: X-Y contour, set 1 (contour error magnified {magnify:g}x)")
     ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
+    fig.subplots_adjust(**MARGINS)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -70,7 +81,7 @@ def contour_error(path: Path, title: str, traces: dict[str, dict]) -> None:
             ax.set_ylim(-lim, lim)
     axes[-1, 0].set_xlabel("t [s]")
     axes[0, 0].set_title(title + f" (y range set by t ≥ {SETTLED_FROM_S:g} s)")
-    fig.tight_layout()
+    fig.subplots_adjust(**_margins(fig, left_in=0.9))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -97,7 +108,7 @@ def plot_commands(path: Path, cycles: np.ndarray, title: str) -> None:
     ax.set_title(title)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    fig.subplots_adjust(**_margins(fig))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -119,7 +130,7 @@ def plot_theta(path: Path, cycles: np.ndarray, title: str) -> bool:
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.12, right=0.98, bottom=0.08, top=0.93, wspace=0.42, hspace=0.12)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return True

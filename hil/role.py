@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import signal
 import sys
 
@@ -115,11 +114,3 @@ def run_role(name: str, args, start, finish) -> int:
         if "role" in keep:
             finish(cfg, keep["role"], rc)
     return rc
-
-
-def exit_now(code: int) -> None:
-    """Leave without the interpreter's teardown (slow with zenoh and numpy loaded): by now the
-    record is saved and the bus closed, and a supervisor is waiting for us."""
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)

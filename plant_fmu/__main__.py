@@ -5,7 +5,8 @@ import argparse
 import logging
 import sys
 
-from hil.role import add_common_arguments, emit, exit_now, run_role
+from hil.command import exit_now
+from hil.role import add_common_arguments, emit, run_role
 from hil.rt.setup import GIL_SWITCH_S, format_setup, setup_realtime
 
 log = logging.getLogger("hil.plant")

@@ -23,10 +23,11 @@ from hil.can import cia
 from hil.can import schedule as cs
 from hil.can.bus import open_bus
 from hil.can.busload import frame_time_classical
+from hil.command import exit_now
 from hil.config import BusConfig, load_config
 from hil.errors import HilError, Terminated
 from hil.faults import Fault
-from hil.role import emit, exit_now, install_signal_handlers
+from hil.role import emit, install_signal_handlers
 from hil.rt.setup import setup_realtime
 
 BABBLE_DLC = 8

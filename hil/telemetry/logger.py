@@ -74,7 +74,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import orjson
 
-from hil.command import module_main
+from hil.command import exit_now, module_main
 from hil.errors import RecordingError
 from hil.extras import has
 from hil.plots import pyplot
@@ -613,10 +613,13 @@ class Logger:
                 break
             self._stop.wait(0.02)
         self.end_reason = reason
-        # drain: whatever is still on its way (data and liveliness travel at different priorities)
+        # drain: whatever is still on its way (data and liveliness travel at different priorities),
+        # until every sample the end events count is in, or nothing came for a while
         if not self._stop_reason:
             end = time.monotonic() + self.drain_max_s
             while time.monotonic() < end:
+                if self.end_check()["ok"]:
+                    break
                 with self._lock:
                     idle = time.monotonic() - self._last_rx
                 if idle >= min(self.idle_end_s, 0.3):
@@ -777,4 +780,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())
