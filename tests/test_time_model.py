@@ -197,6 +197,28 @@ def test_the_verdict_judges_skips_bursts_and_overruns():
     assert set(BUDGETS) >= {"overrun_fraction", "skipped_fraction", "held_fraction", "longest_stall_s"}
 
 
+def test_ticks_skipped_inside_a_stall_beyond_its_budget_are_judged_with_the_stall():
+    """A 12.2 ms stall skips 60 ticks, more than the skipped-ticks budget (0.5 % of 10,000): the
+    run is invalid by that stall, and its ticks do not fail that budget a second time. The same
+    number of ticks skipped one at a time (each gap within the stall budget) do fail it, and so do
+    55 single skips beside the stall."""
+    n = 10_000
+    stall = range(5000, 5060)
+    fig = realtime_figures(*_records(n, skip=stall), 2e-4)
+    assert fig["skipped_ticks"] == 60 == fig["skipped_in_stalls"]
+    valid, reasons = judge(fig)
+    assert not valid and reasons == ["longest stall 12.20 ms, budget 2.00 ms",
+                                     "longest time without a fresh sample 12.20 ms (61 periods), budget 2.00 ms"]
+    spread = [2000 + 3 * i for i in range(60)]  # 0.4 ms gaps: no stall
+    fig = realtime_figures(*_records(n, skip=spread), 2e-4)
+    assert fig["skipped_in_stalls"] == 0
+    assert judge(fig)[1] == ["skipped ticks: 60 of 10000 cycles (0.60 %), budget 0.50 %"]
+    fig = realtime_figures(*_records(n, skip=[*stall, *spread[:55]]), 2e-4)
+    assert fig["skipped_ticks"] == 115 and fig["skipped_in_stalls"] == 60
+    assert judge(fig)[1][0] == ("skipped ticks: 55 of 10000 cycles (0.55 %), budget 0.50 % "
+                                "(and 60 inside stalls beyond the stall budget)")
+
+
 def test_the_figures_split_a_cycle_into_its_parts():
     """Each part's percentiles come from its own field (held cycles excluded on the controller's
     side); a record without the fields (schema 2) still gives the other figures."""

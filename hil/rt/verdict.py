@@ -80,8 +80,9 @@ class InvalidReason:
         if c is Reason.NO_CYCLES:
             return "no cycle was recorded"
         if any(c is code for code, _, _ in FRACTIONS):
+            beside = f" (and {f['in_stalls']} inside stalls beyond the stall budget)" if f.get("in_stalls") else ""
             return (f"{c.value}: {f['count']} of {f['cycles']} cycles ({100 * (f['count'] / f['cycles']):.2f} %), "
-                    f"budget {100 * f['budget']:.2f} %")
+                    f"budget {100 * f['budget']:.2f} %{beside}")
         if c is Reason.STALL:
             return f"longest stall {f['stall_s'] * 1e3:.2f} ms, budget {f['budget_s'] * 1e3:.2f} ms"
         if c is Reason.NO_SAMPLE:
@@ -180,7 +181,9 @@ class TimingAccumulator:
         self.k_first = self.k_last = None
         self.sums = {"overruns": 0, "held": 0, "late_rpdo": 0}
         self.longest_stall_s = 0.0
-        self._last_sync = None
+        self._last_sync = self._last_k = None
+        # the ticks skipped inside stalls beyond the stall budget: the STALL reason judges those
+        self.skipped_in_stalls = 0
         self.longest_gap_periods = 0  # the most grid periods between two fresh samples
         self._last_fresh_k = None
         self.wake = Hist(0.1, 100_000.0)          # µs
@@ -216,16 +219,20 @@ class TimingAccumulator:
             if fresh_k.size:
                 self._last_fresh_k = int(fresh_k[-1])
             sync = c["sync_ns"].astype(np.int64)
+            ks = c["k"].astype(np.int64)
             if self._last_sync is not None:
                 sync = np.concatenate(([self._last_sync], sync))
+                ks = np.concatenate(([self._last_k], ks))
             gaps_us = np.diff(sync) / 1e3
             if gaps_us.size:
                 self.longest_stall_s = max(self.longest_stall_s, float(gaps_us.max()) / 1e6)
+                stalled = gaps_us > stall_budget_s(self.period_s) * 1e6
+                self.skipped_in_stalls += int((np.diff(ks)[stalled] - 1).clip(min=0).sum())
                 self.jitter.add(np.abs(gaps_us - self.period_s * 1e6))
                 self._periods[0] += int(gaps_us.size)
                 self._periods[1] += float(gaps_us.sum())
                 self._periods[2] += float(np.square(gaps_us).sum())
-            self._last_sync = int(sync[-1])
+            self._last_sync, self._last_k = int(sync[-1]), int(ks[-1])
             self.wake.add(c["wake_ns"].astype(np.float64) / 1e3)
             self.compute.add(c["compute_ns"].astype(np.float64) / 1e3)
             self.sync_to_rpdo.add(c["sync_to_rpdo_ns"][~held].astype(np.float64) / 1e3)
@@ -265,6 +272,7 @@ class TimingAccumulator:
         if not self.n:
             return out
         out["skipped_ticks"] = self.k_last - self.k_first + 1 - self.n
+        out["skipped_in_stalls"] = self.skipped_in_stalls
         out.update(self.sums)
         out["longest_stall_s"] = self.longest_stall_s
         out["longest_without_sample_s"] = self.longest_gap_periods * self.period_s
@@ -326,9 +334,13 @@ def judge_reasons(figures: dict, outcome: str = "completed", lost_samples: int =
         return [*reasons, InvalidReason(Reason.NO_CYCLES)]
     span = n + figures.get("skipped_ticks", 0)
     for code, key, budget_key in FRACTIONS:
-        count = figures.get(key, 0)
+        count, extra = figures.get(key, 0), {}
+        if code is Reason.SKIPPED_TICKS and figures.get("skipped_in_stalls"):
+            # the ticks a stall beyond its budget skipped are judged with it (STALL), not twice
+            extra = {"in_stalls": figures["skipped_in_stalls"]}
+            count -= extra["in_stalls"]
         if count / span > b[budget_key]:
-            reasons.append(InvalidReason(code, {"count": count, "cycles": span, "budget": b[budget_key]}))
+            reasons.append(InvalidReason(code, {"count": count, "cycles": span, "budget": b[budget_key], **extra}))
     stall = figures.get("longest_stall_s", 0.0)
     stall_budget = stall_budget_s(figures.get("period_s", 0.0), b)
     if stall > stall_budget:
