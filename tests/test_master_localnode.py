@@ -19,6 +19,7 @@ from busrig import NO_ENVELOPE
 from canopen.sdo.exceptions import SdoAbortedError
 from localnode_drive import OE, QSA, READY, SOD, make_drives
 
+from controller_rt import cyclic
 from controller_rt.controller import ControllerRole
 from controller_rt.cyclic import EnvelopeStop
 from controller_rt.master import BootError, DriveMaster
@@ -283,6 +284,15 @@ def test_a_refused_abort_connection_option_stops_the_boot():
 
 
 # -- 5. a short lockstep run -----------------------------------------------------------------------
+
+@pytest.fixture(autouse=True)
+def tpdo_wait_of_a_lockstep_without_losses(monkeypatch):
+    """No TPDO is lost in these runs, and the drives answer from threads of this test process,
+    whose garbage collector can pause it for longer than a lockstep cycle's 0.1 s floor: each
+    cycle waits the whole 0.5 s for its TPDOs, so that only a drive that does not answer is
+    late."""
+    monkeypatch.setattr(cyclic, "LOCKSTEP_TPDO_WAIT_MIN_S", cyclic.LOCKSTEP_TPDO_WAIT_S)
+
 
 def run_role(channel, duration=2.0, envelope=None, timeout=20.0, mode="lockstep"):
     cfg = RunConfig(duration=duration, telemetry_hub=None, drives="drive-1ms", profile="classical", period=PERIOD,
