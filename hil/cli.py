@@ -233,13 +233,16 @@ def cmd_config(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole parser; with `command` (what main finds on its command line) the arguments of
+    the commands that live in their own modules are added for that one alone, so that `hil --help`
+    and every other command import none of those modules."""
     parser = argparse.ArgumentParser(prog="hil", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     _add_case_commands(sub)
     _add_run_command(sub)
     _add_config_command(sub)
-    _add_module_commands(sub)
+    _add_module_commands(sub, command)
     _add_cli_reference_command(sub)
     return parser
 
@@ -305,8 +308,9 @@ def _add_config_command(sub) -> None:
     p.set_defaults(func=cmd_config)
 
 
-def _add_module_commands(sub) -> None:
-    """The commands whose module has add_arguments(parser) and run(args)."""
+def _add_module_commands(sub, command: str | None = None) -> None:
+    """The commands whose module has add_arguments(parser) and run(args): each module imported
+    only where its arguments are wanted (build_parser)."""
     for name, module, text in (
             ("bench", "hil.experiments.bench", "benchmarks: figures, not pass/fail"),
             ("study", "hil.experiments.study", "hil study period: contour error against the period"),
@@ -322,8 +326,10 @@ def _add_module_commands(sub) -> None:
             ("build-fmu", "plant_fmu.build", "build the gantry FMUs (FMI 2.0 and 3.0) into the cache"),
             ("build", "hil.experiments.build", "compile everything the bench compiles (FMUs, C libraries, laws) into the cache"),
             ("busload", "hil.can.busload", "worst-case bus time of one cycle's CANopen frames")):
-        mod = importlib.import_module(module)
         p = sub.add_parser(name, help=text)
+        if command is not None and command != name:
+            continue
+        mod = importlib.import_module(module)
         mod.add_arguments(p)
         p.set_defaults(func=mod.run)
 
@@ -345,7 +351,8 @@ def cmd_cli_reference(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(command=next((a for a in argv if not a.startswith("-")), ""))
     args = parser.parse_args(argv)
     return call(f"hil {args.command}", args.func, args)
 

@@ -34,12 +34,20 @@ def test_the_probe_sees_a_heavy_import():
     assert loaded_after("import matplotlib") == ["matplotlib"]
 
 
-def test_hil_help_runs_without_them():
+# `hil --help` lists the commands that live in modules of their own without importing them (nor
+# numpy, which most of them do): their arguments are built for the command that is run
+COMMAND_MODULES = ("numpy", "hil.experiments.bench", "hil.experiments.tune", "hil.experiments.study",
+                   "hil.experiments.fault_matrix", "hil.telemetry.logger", "plant_fmu.build")
+
+
+@pytest.mark.parametrize("argv,absent", [(["--help"], HEAVY + COMMAND_MODULES),
+                                         (["bench", "--help"], HEAVY + COMMAND_MODULES[2:])])
+def test_hil_help_runs_without_them(argv, absent):
     out = subprocess.run([sys.executable, "-c", "import sys\nfrom hil.cli import main\n"
-                          "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
-                          f"print('LOADED', [m for m in {HEAVY!r} if m in sys.modules])"],
+                          f"try:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
+                          f"print('LOADED', [m for m in {absent!r} if m in sys.modules])"],
                          capture_output=True, text=True, timeout=120)
-    assert "usage: hil" in out.stdout
+    assert f"usage: hil {argv[0] if argv[0] != '--help' else ''}".rstrip() in out.stdout
     assert "LOADED []" in out.stdout, out.stdout[-300:]
 
 
