@@ -388,6 +388,9 @@ def summarize(faults: list[Fault], injected: list[dict], detections: list[dict],
                "detected": seen is not None, "detected_by": seen and seen["by"], "detected_as": seen and seen["what"],
                "detected_cycle": seen and seen.get("cycle"), "detection_latency_s": latency,
                "reaction_latency_s": None}
+        signalled = [e["signalled_cycle"] for e in mine if e.get("signalled_cycle") is not None]
+        if signalled:  # a stall or a kill: the cycle its signal went out in
+            row["signalled_cycle"] = min(signalled)
         resumed = [e["resumed_cycle"] for e in mine if e.get("resumed_cycle") is not None]
         if resumed:  # a stall: the cycle of its SIGCONT
             row["resumed_cycle"] = max(resumed)

@@ -416,10 +416,11 @@ def test_a_stalled_plant_stops_the_realtime_run(tmp_path):
     f = idx["faults"]
     assert f["outcome"] == "fault" and f["faults"][0]["detected_as"] in ("tpdo_missing", "tpdo_lost"), (f["faults"], f["detections"][-8:])
     # the first cycle it does not answer, give or take: counted in the run's own cycles (from the
-    # cycle the injector stopped the plant in to the controller's first held one), not on the wall
-    # clock of this busy machine, where the injector itself may be scheduled late
+    # cycle the injector acted in, and the one its SIGSTOP went out in, to the controller's first
+    # held one), not on the wall clock of this busy machine, where the injector itself may be
+    # scheduled out between the two
     row = f["faults"][0]
-    assert 0 <= row["detected_cycle"] - row["cycle"] <= round(0.005 / REALTIME_PERIOD_S), row
+    assert row["cycle"] <= row["detected_cycle"] <= row["signalled_cycle"] + round(0.005 / REALTIME_PERIOD_S), row
     assert f["drives_disabled"] and f["faults"][0]["reaction_latency_s"] >= 0.045  # only once it runs again
 
 

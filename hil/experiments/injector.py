@@ -115,6 +115,9 @@ class Injector:
             else:
                 self._signal(pid, signal.SIGKILL)
                 record.update(pid=pid, role=role)
+            # the cycle the signal went out in: this process may be scheduled out between the
+            # cycle it acted on (`cycle`) and the signal, on a busy machine
+            record["signalled_cycle"] = self.now_k()
         self.injected.append(record)
         emit(event="injected", **record)
 
