@@ -111,10 +111,7 @@ class GantryFMU:
             else:
                 self._instantiate3(md, instance_name)
             self._bind_hot_path(variables, self.has_force)
-            for name, value in parameters.items():
-                self.set_parameter(name, value)
-            self._initialize()
-            self._in_step = True
+            self._start(parameters)
         except BaseException:
             self.close()
             raise
@@ -203,8 +200,6 @@ class GantryFMU:
             raise FMUError(f"{self.path}: fmi2Instantiate failed: {self._log_text()}") from e
         self._fn = _bind(fmu.dll, "fmi2")
         self._c = ctypes.c_void_p(fmu.component)
-        self._check("fmi2SetupExperiment",
-                    self._fn["fmi2SetupExperiment"](self._c, 0, 0.0, self.time, 0, 0.0))
 
     def _instantiate3(self, md, instance_name):
         from fmpy.fmi3 import FMU3Slave
@@ -279,14 +274,18 @@ class GantryFMU:
         parameters = dict(parameters or {})
         for name in parameters:
             self._parameter_variable(name)
-        v2 = self.fmi_version == "2.0"
-        reset = "fmi2Reset" if v2 else "fmi3Reset"
+        reset = "fmi2Reset" if self.fmi_version == "2.0" else "fmi3Reset"
         if reset not in self._fn:
             raise FMUError(f"{self.path}: the FMU's library has no {reset}")
         self._check(reset, self._fn[reset](self._c))
         self._in_step = self._initialized = False
         self.time = float(start_time)
-        if v2:
+        self._start(parameters)
+
+    def _start(self, parameters: dict[str, float]) -> None:
+        """From instantiated to step mode: the experiment's start (FMI 2), the parameters, then
+        initialization mode entered and left."""
+        if self.fmi_version == "2.0":
             self._check("fmi2SetupExperiment",
                         self._fn["fmi2SetupExperiment"](self._c, 0, 0.0, self.time, 0, 0.0))
         for name, value in parameters.items():
