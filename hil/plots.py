@@ -26,18 +26,17 @@ def pyplot():
 
 
 COLORS = {"pid": "tab:red", "arc": "tab:blue", "dcarc": "tab:green"}
-
-# Fixed margins rather than tight_layout, which measures every tick label of every panel (half of
-# a run's figure time): the labels here are of known length.
-MARGINS = {"left": 0.14, "right": 0.97, "bottom": 0.09, "top": 0.94}
-
-
-def _margins(fig, left_in: float = 0.75, bottom_in: float = 0.5, top_in: float = 0.35) -> dict:
-    """subplots_adjust's fractions for margins given in inches, on a figure of any height."""
-    w, h = fig.get_size_inches()
-    return {"left": left_in / w, "right": 1 - 0.15 / w, "bottom": bottom_in / h, "top": 1 - top_in / h,
-            "hspace": 0.15}
 LABELS = {"pid": "C1 PID", "arc": "C2 ARC", "dcarc": "C3 DCARC"}
+
+
+def _margins(fig, left_in: float = 0.75, bottom_in: float = 0.5, top_in: float = 0.35, right_in: float = 0.15,
+             **spacing: float) -> dict:
+    """subplots_adjust's fractions for margins given in inches, on a figure of any size: fixed
+    margins rather than tight_layout, which measures every tick label of every panel (half of a
+    run's figure time), for labels of known length."""
+    w, h = fig.get_size_inches()
+    return {"left": left_in / w, "right": 1 - right_in / w, "bottom": bottom_in / h, "top": 1 - top_in / h,
+            "hspace": 0.15, **spacing}
 
 
 def contour_xy(path: Path, contour: str, traces: dict[str, dict], magnify: float = 1000.0,
@@ -61,7 +60,7 @@ def contour_xy(path: Path, contour: str, traces: dict[str, dict], magnify: float
     ax.set_ylabel("y [m]")
     ax.set_title(title or f"{contour}: X-Y contour, set 1 (contour error magnified {magnify:g}x)")
     ax.legend(loc="upper right", fontsize=8)
-    fig.subplots_adjust(**MARGINS)
+    fig.subplots_adjust(**_margins(fig, left_in=0.84, bottom_in=0.54, top_in=0.36, right_in=0.18))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -130,7 +129,8 @@ def plot_theta(path: Path, cycles: np.ndarray, title: str) -> bool:
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
     fig.suptitle(title)
-    fig.subplots_adjust(left=0.12, right=0.98, bottom=0.08, top=0.93, wspace=0.42, hspace=0.12)
+    fig.subplots_adjust(**_margins(fig, left_in=1.08, bottom_in=0.56, top_in=0.49, right_in=0.18, wspace=0.42,
+                                   hspace=0.12))
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return True

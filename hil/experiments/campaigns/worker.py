@@ -3,6 +3,7 @@ package installed (the FMU is built into its own cache on first use)."""
 from __future__ import annotations
 
 import atexit
+import functools
 import os
 import socket
 import time
@@ -21,18 +22,14 @@ def _worker_address() -> str | None:
         return None
 
 
-_FMUS = None
-
-
+@functools.cache
 def _fmus():
     """The worker process's FMU instances, kept from case to case (hil.experiments.reference.FMUPool)."""
-    global _FMUS
-    if _FMUS is None:
-        from hil.experiments.reference import FMUPool
+    from hil.experiments.reference import FMUPool
 
-        _FMUS = FMUPool()
-        atexit.register(_FMUS.close)  # the extracted FMUs go with the worker
-    return _FMUS
+    pool = FMUPool()
+    atexit.register(pool.close)  # the extracted FMUs go with the worker
+    return pool
 
 
 def run_case(spec: dict) -> dict:
