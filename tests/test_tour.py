@@ -61,8 +61,9 @@ def _interrupt(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
-def hil(cwd: Path, *args: str, expect: int = 0, timeout: float = TIMEOUT_S) -> str:
-    """Run `hil ARGS` in `cwd`; its stdout. Fails on another exit code, a traceback or overrunning."""
+def hil(cwd: Path, *args: str, expect: int | tuple[int, ...] = 0, timeout: float = TIMEOUT_S) -> str:
+    """Run `hil ARGS` in `cwd`; its stdout. Fails on another exit code than `expect` (one or a
+    tuple), a traceback or overrunning."""
     proc = subprocess.Popen([*HIL, *args], cwd=cwd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
@@ -74,7 +75,7 @@ def hil(cwd: Path, *args: str, expect: int = 0, timeout: float = TIMEOUT_S) -> s
     finally:
         _interrupt(proc)
     shown = f"hil {' '.join(args)} (in {cwd}) exited {proc.returncode}:\n{out[-2000:]}\n{err[-3000:]}"
-    assert proc.returncode == expect, shown
+    assert proc.returncode in (expect if isinstance(expect, tuple) else (expect,)), shown
     assert "Traceback" not in err, shown
     return out
 
@@ -133,10 +134,15 @@ def test_a_run_watched_live_by_hil_view(tmp_path):
 
 
 def test_a_realtime_run(tmp_path):
-    # no SCHED_FIFO: the paths are this test's subject, and the machine may be measuring timing
+    """No SCHED_FIFO: the paths are this test's subject, and the machine may be measuring timing.
+    At SCHED_OTHER, a plant the scheduler or the host keeps off its CPU for 26 periods (5.2 ms)
+    ends the run in the controller's communication-loss stop (exit 5), a run's honest outcome on a
+    loaded machine: the test takes that stop, and only it, by the code the run recorded."""
     hil(tmp_path, "run", "--mode", "realtime", "--duration", "0.2", "--rt-priority", "0", "--telemetry", hub(),
-        "--out", "results/rt")
+        "--out", "results/rt", expect=(0, EXIT_FAULT_STOP))
     assert assert_run(tmp_path, "results/rt")["mode"] == "realtime"
+    stop = json.loads((tmp_path / "results" / "rt" / "indexes.json").read_text())["stop"]
+    assert stop is None or stop["code"] == "COMMUNICATION_LOSS", stop
 
 
 def test_a_drive_fault(tmp_path):
