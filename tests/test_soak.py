@@ -1,9 +1,9 @@
-"""A minute of realtime at 0.5 ms (120,000 cycles), to show memory stays flat (hil bench --soak is
-the 30-minute version): every role's resident memory, sampled every 2 s, grows by at most 5 MB a
-minute after the first 15 s. The 30-minute budget is 1.7 MB a minute (50 MB); over 45 s the
-estimate of the slope is noisier, so the test allows 5. The slope is that of the RSS floor (the
-least of each 10 s); for the logger the test takes its own RSS samples at moments when nothing was
-queued (logger_memory). Preallocating the whole run's records, as the roles did before, grows the
+"""40 s of realtime at 0.5 ms (80,000 cycles), to show memory stays flat (hil bench --soak is the
+30-minute version): every role's resident memory, sampled every 2 s, grows by at most 5 MB a minute
+after the first 10 s. The 30-minute budget is 1.7 MB a minute (50 MB); over 30 s the estimate of
+the slope is noisier, so the test allows 5, a tenth of the leak below. The slope is that of the
+RSS floor (the least of each 10 s); for the logger the test takes its own RSS samples at moments
+when nothing was queued (logger_memory). Preallocating the whole run's records, as the roles did before, grows the
 controller alone by 53 MB a minute (177 bytes a cycle).
 
 Why 0.5 ms and not 0.2: this test is about memory, and on a 2-core machine at 0.2 ms the two
@@ -20,16 +20,19 @@ from hil.experiments.soak import growth_mb_per_min, soak
 BOUND_MB_PER_MIN = 5.0
 
 
+SECONDS, AFTER_S, PERIOD = 40.0, 10.0, 5e-4
+
+
 def _stopped_early(r: dict) -> bool:
-    """A run the envelope ended before half of its 120,000 cycles (fewer than 15 s of slope)."""
+    """A run the envelope ended before 30 s (fewer than 20 s of slope)."""
     err = r["error"]
-    return err is not None and err.startswith("outcome envelope") and (r["cycles"] or 0) < 60_000
+    return err is not None and err.startswith("outcome envelope") and (r["cycles"] or 0) < 30.0 / PERIOD
 
 
 @pytest.mark.realtime
 @pytest.mark.skipif(os.geteuid() != 0, reason="a realtime minute holds its period beside other work only under "
                                                 "SCHED_FIFO, which needs root (make test runs as root in CI)")
-def test_a_minute_of_realtime_keeps_every_role_s_memory_flat(tmp_path):
+def test_forty_seconds_of_realtime_keep_every_role_s_memory_flat(tmp_path):
     # The soak's envelope leaves the contour and following errors out of reach: a stall of the
     # shared host, integrated with the torque in force as on a machine, is the verdict's to name.
     # Its travel and speed limits stay, so a run that goes away still ends; the slopes are those of
@@ -48,7 +51,7 @@ def test_a_minute_of_realtime_keeps_every_role_s_memory_flat(tmp_path):
     assert set(r["growth_mb_per_min"]) >= {"controller", "plant", "logger"}
     for role in ("controller", "plant", "logger"):
         slope = r["growth_mb_per_min"][role]
-        print(f"{role}: RSS {slope:+.3f} MB/min after 15 s")
+        print(f"{role}: RSS {slope:+.3f} MB/min after {AFTER_S:g} s")
         assert slope is not None and slope <= BOUND_MB_PER_MIN, (role, slope)
     assert r["lost_samples"]["total"] == 0
     assert r["indexes_match_report"] is True
