@@ -1,6 +1,6 @@
 """40 s of realtime at 0.5 ms (80,000 cycles), to show memory stays flat (hil bench --soak is the
 30-minute version): every role's resident memory, sampled every 2 s, grows by at most 5 MB a minute
-after the first 10 s. The 30-minute budget is 1.7 MB a minute (50 MB); over 30 s the estimate of
+after the first 15 s. The 30-minute budget is 1.7 MB a minute (50 MB); over 25 s the estimate of
 the slope is noisier, so the test allows 5, a tenth of the leak below. The slope is that of the
 RSS floor (the least of each 10 s); for the logger the test takes its own RSS samples at moments
 when nothing was queued (logger_memory). Preallocating the whole run's records, as the roles did before, grows the
@@ -20,32 +20,32 @@ from hil.experiments.soak import growth_mb_per_min, soak
 BOUND_MB_PER_MIN = 5.0
 
 
-SECONDS, AFTER_S, PERIOD = 40.0, 10.0, 5e-4
+SECONDS, AFTER_S, PERIOD = 40.0, 15.0, 5e-4
 
 
 def _stopped_early(r: dict) -> bool:
-    """A run the envelope ended before 30 s (fewer than 20 s of slope)."""
+    """A run the envelope ended before 30 s (fewer than 15 s of slope)."""
     err = r["error"]
     return err is not None and err.startswith("outcome envelope") and (r["cycles"] or 0) < 30.0 / PERIOD
 
 
 @pytest.mark.realtime
-@pytest.mark.skipif(os.geteuid() != 0, reason="a realtime minute holds its period beside other work only under "
+@pytest.mark.skipif(os.geteuid() != 0, reason="a realtime run holds its period beside other work only under "
                                                 "SCHED_FIFO, which needs root (make test runs as root in CI)")
 def test_forty_seconds_of_realtime_keep_every_role_s_memory_flat(tmp_path):
     # The soak's envelope leaves the contour and following errors out of reach: a stall of the
     # shared host, integrated with the torque in force as on a machine, is the verdict's to name.
     # Its travel and speed limits stay, so a run that goes away still ends; the slopes are those of
-    # the samples before such a stop, and a stop before 30 of the 60 s (15 s of slope) is run once
+    # the samples before such a stop, and a stop before 30 of the 40 s (15 s of slope) is run once
     # more.
-    def minute(out):
-        return soak(out, minutes=1.0, every_s=2.0, after_s=15.0, period=5e-4)
+    def forty_seconds(out):
+        return soak(out, minutes=SECONDS / 60.0, every_s=2.0, after_s=AFTER_S, period=PERIOD)
 
-    r = minute(tmp_path / "soak")
+    r = forty_seconds(tmp_path / "soak")
     if _stopped_early(r):
         print(f"the envelope stopped the run early ({r['error']}; longest stall "
               f"{(r['timing'] or {}).get('longest_stall_s')} s): once more")
-        r = minute(tmp_path / "soak-again")
+        r = forty_seconds(tmp_path / "soak-again")
     err = r["error"]
     assert err is None or (err.startswith("outcome envelope") and not _stopped_early(r)), err
     assert set(r["growth_mb_per_min"]) >= {"controller", "plant", "logger"}
