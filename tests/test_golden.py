@@ -36,10 +36,10 @@ slow = pytest.mark.slow
 def fresh(paper_run):
     """Both tables run afresh: the reference is `hil paper`'s results.json (the session's run,
     which test_paper.py's claims read too), the lockstep runs here, in a thread beside it where
-    `hil paper` has not run yet (both are in virtual time, so neither depends on the other's
-    timing)."""
+    `hil paper` has not run yet, two cases at a time (all in virtual time, so no run depends on
+    another's timing)."""
     with ThreadPoolExecutor(1) as pool:
-        lockstep = pool.submit(golden_paper.run_lockstep, GOLDEN["lockstep"]["duration_s"])
+        lockstep = pool.submit(golden_paper.run_lockstep, GOLDEN["lockstep"]["duration_s"], workers=2)
         _, results = paper_run
         reference = {case: golden_paper.index_figures(indexes) for case, indexes in results.items()}
         return {"reference": reference, "lockstep": lockstep.result()}
