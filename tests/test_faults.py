@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -470,9 +471,10 @@ def test_a_lockstep_run_with_faults_is_reproducible_from_its_seeds(tmp_path):
         idx = _hil_run(cfg, tmp_path / name)
         return idx, load_record(tmp_path / name / "cycles.rec")
 
-    a, ca = once("a")
-    b, cb = once("b")
-    _c, cc = once("c", seeds=[8, 3, 11, 4])
+    # three runs at once: each is in virtual time, so neighbours change no frame of it
+    with ThreadPoolExecutor(3) as pool:
+        runs = [pool.submit(once, "a"), pool.submit(once, "b"), pool.submit(once, "c", seeds=[8, 3, 11, 4])]
+        (a, ca), (b, cb), (_c, cc) = (run.result() for run in runs)
     assert [r["seed"] for r in a["faults"]["faults"]] == [7, 3, 11, 4]  # recorded
     assert a["faults"]["faults"][0]["frames"] > 5 and a["faults"]["faults"][2]["frames"] > 5
     for name in ("eps_c", "cmd_x", "cmd_y", "enc_x", "enc_y", "theta_hat", "x", "y"):
