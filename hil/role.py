@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
+import threading
 
 from hil.config import BusConfig, RunConfig, load_config, parse_nodes
 from hil.errors import HilError, Terminated
@@ -83,6 +85,19 @@ def config_from_args(args) -> RunConfig:
     return cfg.validate()
 
 
+# A realtime role locks its memory (mlockall, hil/rt/setup.py), and a locked mapping is resident in
+# full: its threads get stacks of this size instead of RLIMIT_STACK's 8 MiB (the C loops and the
+# Python around them use a few pages of it), and numpy's OpenBLAS gets no worker thread, with its
+# own 8 MiB stack and 32 MiB buffer, for the matrix products a role never computes.
+ROLE_THREAD_STACK = 2 << 20
+
+
+def lean_process() -> None:
+    """Before a role imports numpy or starts a thread: the memory its threads map stays small."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    threading.stack_size(ROLE_THREAD_STACK)
+
+
 def run_role(name: str, args, start, finish) -> int:
     """Run one role process.
 
@@ -99,6 +114,7 @@ def run_role(name: str, args, start, finish) -> int:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
     install_signal_handlers()
+    lean_process()
     keep: dict = {}
     rc = 1
     try:
