@@ -29,7 +29,7 @@ SOURCES = [HERE / "src" / "cycle.c"]
 MAX_NODES = 4
 ROW_RING = 1 << 14  # 3.3 s of a 5 kHz loop that Python may fall behind by (lost rows are counted)
 EVENT_RING = 8192
-LEAD_NS = 20_000   # realtime: poll for the SYNC from this long before it is due ...
+LEAD_NS = 20_000   # realtime: poll for the SYNC from at least this long before it is due (cycle.c follow_lateness) ...
 LATE_NS = 40_000   # ... to this long after, then block
 
 EVENT_DTYPE = np.dtype([("k", "<i8"), ("stamp_ns", "<i8"), ("can_id", "<u4"), ("kind", "<i4"), ("value", "<i8"),
@@ -37,7 +37,7 @@ EVENT_DTYPE = np.dtype([("k", "<i8"), ("stamp_ns", "<i8"), ("can_id", "<u4"), ("
 EV_FRAME, EV_OUTSIDE_WINDOW, EV_SYNC_REPEATED, EV_SYNCS_MISSED, EV_SYNC_SKIPPED, EV_SYNC_IGNORED, EV_RPDO_LENGTH, \
     EV_FMU = range(1, 9)
 COUNTS = ("syncs", "syncs_overtaken", "syncs_missed", "syncs_repeated", "syncs_ignored", "late_rpdo",
-          "rpdo_outside_window", "forwarded", "send_lost", "cpu_ns", "malformed", "overdue_steps")
+          "rpdo_outside_window", "forwarded", "send_lost", "cpu_ns", "malformed", "overdue_steps", "lead_ns")
 
 _i32, _i64, _u32, _d, _p = ctypes.c_int32, ctypes.c_int64, ctypes.c_uint32, ctypes.c_double, ctypes.c_void_p
 _pair = _i32 * 2
@@ -74,11 +74,20 @@ def _load():
     lib.pl_set_nodes.argtypes = (ctypes.POINTER(_Pl), ctypes.POINTER(_Node), ctypes.c_int)
     lib.pl_wake_cost.argtypes = (ctypes.POINTER(_Pl), ctypes.POINTER(_d), ctypes.c_int, ctypes.c_int,
                                  ctypes.POINTER(_i64))
+    lib.pl_lead_after.argtypes = (_i64, _i64, ctypes.POINTER(_d), ctypes.c_int)
+    lib.pl_lead_after.restype = _i64
     for name, size in (("pl_size", ctypes.sizeof(_Pl)), ("pl_node_size", ctypes.sizeof(_Node)),
                        ("pl_row_size", PLANT_DTYPE.itemsize), ("pl_event_size", EVENT_DTYPE.itemsize)):
         if getattr(lib, name)() != size:
             raise native.NativeBuildError(f"{SOURCES[0]}: {name} is {getattr(lib, name)()} in C, {size} here")
     return lib
+
+
+def lead_after(lateness_s, lead_ns: int = LEAD_NS, period_s: float = 2e-4) -> int:
+    """The lead [ns] a realtime loop configured with `lead_ns` wakes with before a SYNC is due,
+    after wake-ups that came `lateness_s` [s] late, in order (cycle.c follow_lateness)."""
+    late = (_d * len(lateness_s))(*[float(v) for v in lateness_s])
+    return int(_load().pl_lead_after(lead_ns, round(period_s * 1e6), late, len(lateness_s)))
 
 
 class NativeLoop:

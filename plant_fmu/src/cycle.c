@@ -102,7 +102,7 @@ typedef struct {  /* plant_fmu.native.EVENT_DTYPE */
 enum { EV_FRAME = 1, EV_OUTSIDE_WINDOW, EV_SYNC_REPEATED, EV_SYNCS_MISSED, EV_SYNC_SKIPPED, EV_SYNC_IGNORED,
        EV_RPDO_LENGTH, EV_FMU };
 enum { C_SYNCS, C_SKIPPED, C_MISSED, C_REPEATED, C_IGNORED, C_LATE_RPDO, C_OUTSIDE_WINDOW, C_FORWARDED,
-       C_SEND_LOST, C_CPU_NS, C_MALFORMED, C_OVERDUE_STEPS, C_N = 16 };
+       C_SEND_LOST, C_CPU_NS, C_MALFORMED, C_OVERDUE_STEPS, C_LEAD_NS, C_N = 16 };
 
 typedef struct {
     canio io;
@@ -111,7 +111,7 @@ typedef struct {
     int32_t fd;                   /* the TPDOs are FD frames */
     double period_s;
     int64_t period_us;
-    int64_t lead_ns, late_ns;     /* realtime: poll from this long before a SYNC is due to this long after */
+    int64_t lead_ns, late_ns;     /* realtime: poll from at least this long before a SYNC is due to this long after */
     /* the FMU */
     int32_t fmi3;
     void *fmu;
@@ -163,6 +163,8 @@ typedef struct {  /* the loop's own */
     double skip_out[8];           /* the FMU's outputs when the batch was read */
     double t_read;
     double t_sent;                /* when the last TPDOs went out */
+    int64_t lead_ns;              /* realtime: how long before a SYNC is due the loop wakes (follow_lateness) */
+    double late_q_ns;             /* the estimate of the LEAD_QUANTILE of its wake-up lateness */
 } pl_run_state;
 
 /* Python's side of the nodes: a consistent copy reaches the loop at its next SYNC. */
@@ -722,6 +724,38 @@ static int handle_seen(pl *p, pl_run_state *r, canio_frame *batch, int n, double
     return rc;
 }
 
+/* The lead follows the loop's own wake-up lateness: its LEAD_QUANTILE (a stochastic quantile
+ * estimate, one step of LEAD_STEP_NS a wake-up, so that a stall moves it by one step) plus
+ * LEAD_MARGIN_NS, between the configured lead and a quarter period. A host whose timers fire late
+ * (a VM's) then has the loop polling when the SYNC comes in most cycles instead of still asleep,
+ * and one with punctual timers spins no longer than the configured lead. */
+#define LEAD_QUANTILE 0.75
+#define LEAD_STEP_NS 500.0
+#define LEAD_MARGIN_NS 5000
+static void follow_lateness(const pl *p, pl_run_state *r, double late_s)
+{
+    r->late_q_ns += late_s * 1e9 > r->late_q_ns ? LEAD_STEP_NS * LEAD_QUANTILE : -LEAD_STEP_NS * (1.0 - LEAD_QUANTILE);
+    if (r->late_q_ns < 0)
+        r->late_q_ns = 0;
+    int64_t lead = (int64_t)r->late_q_ns + LEAD_MARGIN_NS, most = p->period_us * 1000 / 4;
+    r->lead_ns = lead < p->lead_ns ? p->lead_ns : lead > most ? most : lead;
+}
+
+/* follow_lateness over `n` wake-ups `late_s` late, from `lead_ns` (a test's seam): the lead it
+ * ends with [ns] */
+int64_t pl_lead_after(int64_t lead_ns, int64_t period_us, const double *late_s, int n)
+{
+    static pl p;
+    static pl_run_state r;
+    memset(&p, 0, sizeof p);
+    memset(&r, 0, sizeof r);
+    p.lead_ns = r.lead_ns = lead_ns;
+    p.period_us = period_us;
+    for (int i = 0; i < n; i++)
+        follow_lateness(&p, &r, late_s[i]);
+    return r.lead_ns;
+}
+
 static void sleep_until_real(double t_s)
 {
     struct timespec ts;
@@ -745,6 +779,7 @@ int pl_run(pl *p, const double *initial_outputs)
     }
     memcpy(r.out, initial_outputs, sizeof r.out);
     memset(p->counts, 0, sizeof p->counts);
+    r.lead_ns = p->counts[C_LEAD_NS] = p->lead_ns;
     int64_t cpu0 = cpu_ns();
     int rc = 0;
     while (!p->stop_request) {
@@ -753,9 +788,12 @@ int pl_run(pl *p, const double *initial_outputs)
             /* sleep on a timer to just before the next SYNC is due, then poll for it: a frame
              * that comes meanwhile (the RPDO) waits in the socket and wakes no one */
             double due = r.grid_s + (double)p->k * p->period_s;
-            double now = real_s();
-            if (now < due - p->lead_ns * 1e-9)
-                sleep_until_real(due - p->lead_ns * 1e-9);
+            double wake_at = due - (double)r.lead_ns * 1e-9;
+            if (real_s() < wake_at) {
+                sleep_until_real(wake_at);
+                follow_lateness(p, &r, real_s() - wake_at);
+                p->counts[C_LEAD_NS] = r.lead_ns;
+            }
             int64_t poll_end = mono_ns() + (int64_t)((due - real_s()) * 1e9) + p->late_ns;
             int n = 0;
             double t_read = 0, t_start = 0;
