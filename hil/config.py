@@ -195,9 +195,11 @@ class RunConfig:
     telemetry_credentials: Annotated[str | None, _f(desc="the run's credentials file (mode 0600, made by "
                                                            "`hil run`): only the roles log in to publish")] = None
     # waking a blocked process costs tens of µs on a small VM, and polling wins where each spinning
-    # process has a core: the controller polls for its TPDOs through the first 40 µs after its
-    # SYNC (the plant answers within that) instead of paying a wake-up (docs/realtime.md)
-    poll_us: Annotated[int, _f("µs", "receivers poll this long before they block", ge=0, le=100_000)] = 40
+    # process has a core: the controller polls for its TPDOs through the first 80 µs after its
+    # SYNC instead of paying a wake-up (docs/realtime.md). The plant answers within a few µs in
+    # most cycles, which end the poll there; the window is for the ones where the plant's own
+    # wake-up came late.
+    poll_us: Annotated[int, _f("µs", "receivers poll this long before they block", ge=0, le=100_000)] = 80
     rt_priority: Annotated[int | None, _f(desc="SCHED_FIFO priority of the controller (plant: one less)",
                                           ge=0, le=98)] = None
     # the deliberately broken loops the timing tests must fail: "naive" (time.sleep(Ts)),
