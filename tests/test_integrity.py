@@ -222,8 +222,16 @@ def logged_run(out, run_id, cfg, c, p, listen, *, roles_connect=None, credential
     return write_report(logger.path, out), stats
 
 
+# ("recording", "events") counts the logger's own liveliness events too, and a role's `gone` may
+# come after the end of a `hil run`'s recording; tests compare the roles' events instead
 VOLATILE = {("recording", "path"), ("recording", "queue_high_water"), ("recording", "logger_memory"),
-            ("bus", "netns"), ("config",), ("rejected",)}
+            ("recording", "events"), ("bus", "netns"), ("config",), ("rejected",)}
+
+
+def role_events(path: Path) -> list[tuple]:
+    """The roles' events of a recording (not the logger's own), in an order that does not race."""
+    return sorted((e["kind"], e["role"], json.dumps({k: v for k, v in e.items() if k != "wall_ns"}, sort_keys=True))
+                  for e in read_recording(path).events if e.get("source") != "logger" and e["role"] != "logger")
 
 
 def comparable(idx, prefix=()):
@@ -285,6 +293,7 @@ def test_forged_batches_are_rejected_and_counted(tmp_path, reference):
             np.testing.assert_array_equal(rows[name], src[name], err_msg=f"{role}.{name}")
     assert not [e for e in rec.events if e.get("role") not in ("controller", "plant", "logger")]
     assert_same_indexes(clean, idx)
+    assert role_events(tmp_path / "clean" / "recording.mcap") == role_events(tmp_path / "intruded" / "recording.mcap")
     # The old logger checked only what decode_batch checks: it would have recorded these.
     for key_role, payload, reason in forged_batches(n):
         if reason in ("batch/role", "batch/seq", "batch/header", "batch/key", "batch/overlap", "batch/seq_range"):
@@ -458,6 +467,7 @@ def test_the_hub_refuses_the_intruder_and_serves_readers(tmp_path, reference, se
     assert stats["access"] == "authenticated" and stats["rejected"] == {"total": 0, "by_reason": {}}
     assert idx["rejected"]["total"] == 0 and idx["lost_samples"]["total"] == 0 and idx["cycles"] == c.size
     assert_same_indexes(clean, idx)
+    assert role_events(tmp_path / "clean" / "recording.mcap") == role_events(tmp_path / "intruded" / "recording.mcap")
     for mode in ("client", "peer", "router"):
         assert sorted(tried[mode]) == [alive_key("secure", "controller"), alive_key("secure", "plant")], tried
         assert len(tried[mode + " info"]) == 1 and json.loads(tried[mode + " info"][0])["contour"] == "circle"
@@ -693,6 +703,7 @@ def test_hil_run_with_an_intruder_records_the_whole_run(tmp_path):
     assert idx["recording"]["end_reason"] == "end of run (controller and plant end events)"
     assert idx["rejected"] == {"total": 0, "by_reason": {}} and idx["recording"]["access"] == "authenticated"
     assert_same_indexes(clean, idx)
+    assert role_events(tmp_path / "clean" / "recording.mcap") == role_events(tmp_path / "intruded" / "recording.mcap")
     rec = read_recording(tmp_path / "intruded" / "recording.mcap")
     assert np.array_equal(rec.rows["controller"]["seq"], np.arange(n))
     assert np.array_equal(rec.rows["controller"]["k"], np.arange(n))
