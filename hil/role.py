@@ -85,10 +85,10 @@ def config_from_args(args) -> RunConfig:
     return cfg.validate()
 
 
-# A realtime role locks its memory (mlockall, hil/rt/setup.py), and a locked mapping is resident in
-# full: its threads get stacks of this size instead of RLIMIT_STACK's 8 MiB (the C loops and the
-# Python around them use a few pages of it), and numpy's OpenBLAS gets no worker thread, with its
-# own 8 MiB stack and 32 MiB buffer, for the matrix products a role never computes.
+# A realtime role locks its memory (mlockall, hil/rt/setup.py), and what a thread touches stays
+# resident: its threads get stacks of this size instead of RLIMIT_STACK's 8 MiB (the C loops and
+# the Python around them use a few pages of it), and numpy's OpenBLAS gets no worker thread, with
+# its own stack and buffer, for the matrix products a role never computes.
 ROLE_THREAD_STACK = 2 << 20
 
 

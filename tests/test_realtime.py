@@ -137,6 +137,37 @@ def test_setup_holds_the_cpu_latency_until_restore(monkeypatch, tmp_path, restor
     assert fds_open_on(qos) == []
 
 
+@pytest.mark.parametrize("kernel_has_onfault", [True, False])
+def test_memory_is_locked_as_touched_where_the_kernel_can(monkeypatch, restore_rt, kernel_has_onfault):
+    """mlockall asks for MCL_ONFAULT (a role's untouched mappings stay out of RAM); a kernel
+    that refuses the flag (EINVAL) gets the whole lock instead, and the step says which."""
+    calls = []
+
+    class Libc:
+        def mlockall(self, flags):
+            calls.append(flags)
+            if flags & rt.MCL_ONFAULT and not kernel_has_onfault:
+                ctypes.set_errno(errno.EINVAL)
+                return -1
+            return 0
+
+        def munlockall(self):
+            return 0
+
+        def prctl(self, option, *args):
+            return 0
+
+    monkeypatch.setattr(rt, "_libc", lambda: Libc())
+    steps = rt.setup_realtime(priority=None, cpu=None, freeze_gc=False, cpu_latency_us=None)
+    step = {s.name: s for s in steps}["mlockall"]
+    whole = rt.MCL_CURRENT | rt.MCL_FUTURE
+    assert step.ok
+    if kernel_has_onfault:
+        assert calls == [whole | rt.MCL_ONFAULT] and step.detail == "MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT"
+    else:
+        assert calls == [whole | rt.MCL_ONFAULT, whole] and step.detail == "MCL_CURRENT|MCL_FUTURE"
+
+
 def test_setup_libc_missing(monkeypatch, restore_rt):
     def boom():
         raise OSError("no libc")

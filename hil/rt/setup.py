@@ -25,6 +25,11 @@ log = logging.getLogger("hil.realtime")
 # Linux constants (x86-64 / generic ABI)
 MCL_CURRENT = 1
 MCL_FUTURE = 2
+# locked as each page is first touched (Linux 4.4): a role maps about twice what it touches (the
+# libraries' whole text, numpy's buffers), and a full lock would make all of it resident; the
+# cyclic loops touch theirs in their first cycles, and the rings are written through when made
+# (docs/benchmarks/2026-12-25-mlock-onfault.md)
+MCL_ONFAULT = 4
 PR_SET_TIMERSLACK = 29
 PR_GET_TIMERSLACK = 30
 # PM QoS: while a process keeps this open with a value written, no CPU enters an idle state
@@ -131,11 +136,15 @@ def _lock_memory(steps: list[SetupStep], lock_memory: bool, libc, libc_error: st
         _step(steps, "mlockall", False, libc_error)
         return
     try:
+        flags, named = MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT, "MCL_CURRENT|MCL_FUTURE|MCL_ONFAULT"
         ctypes.set_errno(0)
-        rc = libc.mlockall(MCL_CURRENT | MCL_FUTURE)
+        rc = libc.mlockall(flags)
+        if rc != 0 and ctypes.get_errno() == _errno.EINVAL:  # a kernel without MCL_ONFAULT
+            flags, named = MCL_CURRENT | MCL_FUTURE, "MCL_CURRENT|MCL_FUTURE"
+            rc = libc.mlockall(flags)
         if rc == 0:
             _saved["mlock"] = True
-            _step(steps, "mlockall", True, "MCL_CURRENT|MCL_FUTURE")
+            _step(steps, "mlockall", True, named)
         else:
             e = ctypes.get_errno()
             hint = " (RLIMIT_MEMLOCK too low or no CAP_IPC_LOCK)" if e in (
