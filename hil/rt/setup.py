@@ -28,7 +28,7 @@ MCL_FUTURE = 2
 # locked as each page is first touched (Linux 4.4): a role maps about twice what it touches (the
 # libraries' whole text, numpy's buffers), and a full lock would make all of it resident; the
 # cyclic loops touch theirs in their first cycles, and the rings are written through when made
-# (docs/benchmarks/2026-12-25-mlock-onfault.md)
+# (docs/realtime.md, "Real-time set-up")
 MCL_ONFAULT = 4
 PR_SET_TIMERSLACK = 29
 PR_GET_TIMERSLACK = 30
