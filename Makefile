@@ -20,10 +20,12 @@ $(VENV)/.installed-paper: pyproject.toml
 	PYTHONDONTWRITEBYTECODE=1 $(PY) -m pip install --quiet --no-compile -e '.[plots,campaign]'
 	PYTHONDONTWRITEBYTECODE=1 $(PY) -m pip uninstall --quiet --yes cmake setuptools
 	$(VENV)/bin/hil build --quiet
+	$(PY) -m compileall -q hil controller_rt plant_fmu
 	touch $@
 
-# the tests start hundreds of processes: every module's bytecode is written once here, also where
-# PYTHONDONTWRITEBYTECODE would keep each process compiling what it imports
+# the tests start hundreds of processes: every module's bytecode is written once here (the
+# bench's own packages with the paper's venv above), also where PYTHONDONTWRITEBYTECODE would keep
+# each process compiling what it imports
 $(VENV)/.installed-test: $(VENV)/.installed-paper
 	$(PY) -m pip install --quiet -e '.[plots,campaign,parquet,views,test]'
 	$(PY) -m compileall -q -j 0 $(VENV)/lib

@@ -6,7 +6,7 @@ import logging
 
 from hil.command import exit_now
 from hil.errors import HilError
-from hil.role import add_common_arguments, emit, run_role
+from hil.role import add_common_arguments, emit, run_role, wait_for_start
 
 log = logging.getLogger("hil.controller")
 
@@ -23,6 +23,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dry-run", action="store_true",
                    help="boot the drives, read and check them against --drives, print what would be set; enable nothing")
     p.add_argument("--drives", help="the drive description: a preset (bench, drive-1ms, drive-250us) or a TOML file")
+    p.add_argument("--start-on-stdin", action="store_true",
+                   help="load, then wait for a line on stdin before building the master and booting the drives "
+                        "(hil run sends it once the plant and the logger are ready); end of input: exit")
     return p
 
 
@@ -32,6 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     def start(cfg, keep):
         from .controller import ControllerRole  # heavy: imported once the configuration is known good
 
+        if args.start_on_stdin:
+            wait_for_start()
         role = keep["role"] = ControllerRole(cfg, dry_run=args.dry_run)
         if args.dry_run:
             report = role.dry_run()

@@ -30,10 +30,10 @@ def python_module(module: str, *args: str, prefix: Iterable[str] = ()) -> list[s
     return [*prefix, sys.executable, "-m", module, *args]
 
 
-def start(argv: list[str], *, stdout=subprocess.PIPE, stderr=None, text: bool = True,
+def start(argv: list[str], *, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=None, text: bool = True,
           env: dict | None = None, cwd: Path | None = ROOT) -> subprocess.Popen:
-    """A child in a new session (so its own process group), stdin from /dev/null."""
-    return subprocess.Popen(list(argv), stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr, text=text,
+    """A child in a new session (so its own process group), stdin from /dev/null unless given."""
+    return subprocess.Popen(list(argv), stdin=stdin, stdout=stdout, stderr=stderr, text=text,
                             env=python_env() if env is None else env, cwd=str(cwd) if cwd else None,
                             start_new_session=True)
 

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from hil.command import call
+from hil.command import call, exit_now
 from hil.config import (
     CONTOUR_NAMES,
     CONTROLLERS,
@@ -297,7 +297,8 @@ def _add_run_command(sub) -> None:
                    help="inject a fault, e.g. drop:frames=TPDO,at=1.0,burst=5 (repeatable; grammar: hil faults "
                         "grammar, docs/faults.md)")
     p.add_argument("--faults", default=None, metavar="FILE.toml", help="a fault scenario (version = 1, [[fault]] tables)")
-    p.set_defaults(func=cmd_run)
+    # by the time it returns, its children are reaped and its files closed
+    p.set_defaults(func=cmd_run, exit_at_once=True)
 
 
 def _add_config_command(sub) -> None:
@@ -350,12 +351,22 @@ def cmd_cli_reference(args) -> int:
     return run_cli_reference(args)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, exit_at_once: bool = False) -> int:
+    """`hil ...`; with `exit_at_once` (the console script), a command that has nothing left to
+    tear down leaves without the interpreter's teardown (hil.command.exit_now)."""
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser(command=next((a for a in argv if not a.startswith("-")), ""))
     args = parser.parse_args(argv)
-    return call(f"hil {args.command}", args.func, args)
+    rc = call(f"hil {args.command}", args.func, args)
+    if exit_at_once and getattr(args, "exit_at_once", False):
+        exit_now(rc)
+    return rc
+
+
+def script() -> int:
+    """The `hil` console script."""
+    return main(exit_at_once=True)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(script())

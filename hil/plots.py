@@ -2,6 +2,10 @@
 from __future__ import annotations
 
 import math
+import os
+import sys
+import traceback
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +27,40 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def draw_figures(jobs: list[tuple[str, Callable[[], object]]]) -> list[str]:
+    """Draw each figure (its file name, and a function that draws it and returns False when there
+    is nothing to draw); the last one in a child process forked for it while this one draws the
+    others, when the process may use a second CPU. Returns the names drawn, in order; a figure
+    that fails is not among them, and its traceback is on stderr.
+
+    matplotlib draws in Python (the GIL), so a thread would not help; a forked child starts with
+    everything loaded. The child only draws and writes its file, then leaves with os._exit."""
+    if len(jobs) < 2 or len(os.sched_getaffinity(0)) < 2 or not hasattr(os, "fork"):
+        return [name for name, draw in jobs if _drawn(draw)]
+    pyplot()  # loaded before the fork, never half-imported by another thread
+    *here, (last_name, last_draw) = jobs
+    pid = os.fork()
+    if pid == 0:  # the child
+        code = 0 if _drawn(last_draw) else 1
+        sys.stderr.flush()
+        os._exit(code)
+    try:
+        drawn = [name for name, draw in here if _drawn(draw)]
+    finally:
+        _, status = os.waitpid(pid, 0)
+    if os.waitstatus_to_exitcode(status) == 0:
+        drawn.append(last_name)
+    return drawn
+
+
+def _drawn(draw: Callable[[], object]) -> bool:
+    try:
+        return draw() is not False
+    except Exception:
+        traceback.print_exc()
+        return False
 
 
 COLORS = {"pid": "tab:red", "arc": "tab:blue", "dcarc": "tab:green"}

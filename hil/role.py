@@ -45,6 +45,17 @@ def setup_logging(role: str) -> None:
     logging.getLogger("canopen").setLevel(logging.ERROR)
 
 
+class SupervisorGone(HilError):
+    """Standard input ended before the line a role started with --start-on-stdin waits for."""
+
+
+def wait_for_start() -> None:
+    """Block until a line arrives on stdin: the supervisor started this role early, to load its
+    modules while the others get ready, and says when to go on."""
+    if not sys.stdin.readline():
+        raise SupervisorGone("standard input ended before the start line (the supervisor is gone)")
+
+
 def add_common_arguments(p) -> None:
     p.add_argument("--config", help="run configuration (JSON), as `hil run` writes it")
     p.add_argument("--bus", help="python-can bus as INTERFACE[:CHANNEL], e.g. socketcan:vcan0")

@@ -228,10 +228,12 @@ VOLATILE = {("recording", "path"), ("recording", "queue_high_water"), ("recordin
             ("recording", "events"), ("bus", "netns"), ("config",), ("rejected",)}
 
 
-def role_events(path: Path) -> list[tuple]:
-    """The roles' events of a recording (not the logger's own), in an order that does not race."""
-    return sorted((e["kind"], e["role"], json.dumps({k: v for k, v in e.items() if k != "wall_ns"}, sort_keys=True))
-                  for e in read_recording(path).events if e.get("source") != "logger" and e["role"] != "logger")
+def role_events(path: Path) -> list[tuple[str, str]]:
+    """(kind, role) of each of the roles' events in a recording (not the logger's own), sorted:
+    what two identical runs share (an end event's sample count, a detection in the end phase and
+    the wall times are the run's own)."""
+    return sorted((e["kind"], e["role"]) for e in read_recording(path).events
+                  if e.get("source") != "logger" and e["role"] != "logger" and e["kind"] not in ("detected", "late"))
 
 
 def comparable(idx, prefix=()):

@@ -224,3 +224,31 @@ def test_killing_the_logger_over_udp_multicast_leaves_the_run_going_and_a_readab
     assert rec.controller.size > 1000 and rec.plant.size > 1000  # what was flushed before the kill
     assert main(["report", str(tmp_path / "recording.mcap"), "--out", str(tmp_path / "offline")]) == 0
     assert (tmp_path / "offline" / "report.md").exists()
+
+
+def test_a_controller_started_early_waits_for_its_start_line_and_leaves_when_there_is_none(tmp_path):
+    """`hil run` starts the controller beside the plant and tells it when to boot the drives (a
+    line on its stdin). Until then it opens no bus; if its stdin ends first (the supervisor is
+    gone), it leaves with one line and the run-error code, never a traceback."""
+    from hil import children
+    from hil.can.hostbus import base_directory
+
+    config = tmp_path / "config.json"
+    channel = f"early-{os.getpid()}"
+    cfg = RunConfig(mode="lockstep", duration=0.2, bus=BusConfig.parse(f"hostbus:{channel}").to_dict())
+    config.write_text(json.dumps(cfg.to_dict()))
+    proc = children.start(children.python_module("controller_rt", "--config", str(config), "--start-on-stdin"),
+                          stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        time.sleep(1.0)  # long enough to have imported everything and, without the wait, opened the bus
+        assert proc.poll() is None
+        assert not list((Path(base_directory()) / channel).glob(f"{proc.pid}-*.sock"))  # no bus yet
+        out, err = proc.communicate(timeout=30)  # closes its stdin first
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 3, err
+    assert err.strip().splitlines()[-1] == ("controller: error: standard input ended before the start line "
+                                            "(the supervisor is gone)"), err
+    assert "Traceback" not in err and "boot" not in out

@@ -800,3 +800,34 @@ def test_a_role_started_before_its_hub_connects_once_the_hub_is_up(endpoint):
     with pytest.raises(TelemetryError, match="no telemetry hub"):
         open_client_when_up([endpoint], wait_s=0.3)
     assert time.monotonic() - t0 >= 0.3
+
+
+@pytest.mark.parametrize("cpus", [2, 1])
+def test_figures_drawn_beside_each_other_are_all_there_and_a_failed_one_is_not_listed(tmp_path, capfd, monkeypatch,
+                                                                                      cpus):
+    """draw_figures draws the last figure in a forked child beside the others when it has a second
+    CPU (in this process with one): every file is written and listed in order; one that draws
+    nothing, or fails (its traceback on stderr), is not listed, and the rest are drawn."""
+    from hil.plots import draw_figures
+
+    if cpus == 1:
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    else:
+        assert len(os.sched_getaffinity(0)) >= 2, "this test needs a machine of two CPUs or more"
+
+    def writes(name):
+        return lambda: (tmp_path / name).write_text(str(os.getpid()))
+
+    def fails():
+        raise RuntimeError("a figure failed")
+
+    assert draw_figures([("a", writes("a")), ("b", writes("b")), ("c", writes("c"))]) == ["a", "b", "c"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "c"]
+    pids = {name: int((tmp_path / name).read_text()) for name in "abc"}
+    assert pids["a"] == pids["b"] == os.getpid()
+    assert (pids["c"] != os.getpid()) == (cpus == 2)  # drawn in the child
+    assert draw_figures([("a", writes("a")), ("nothing", lambda: False)]) == ["a"]
+    capfd.readouterr()
+    assert draw_figures([("broken", fails), ("a", writes("a")), ("broken too", fails)]) == ["a"]
+    err = capfd.readouterr().err
+    assert err.count("RuntimeError: a figure failed") == 2, err

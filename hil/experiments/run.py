@@ -12,6 +12,7 @@ a babbling node (hil.faults), a fault injector (hil.experiments.injector) joins 
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
@@ -82,10 +83,10 @@ def _reader(role: Role) -> None:
         role.events.put(event)
 
 
-def _start(name: str, argv: list[str], out: Path) -> Role:
+def _start(name: str, argv: list[str], out: Path, stdin=subprocess.DEVNULL) -> Role:
     log_path = out / f"{name}.log"
     with open(log_path, "w") as log_file:
-        proc = children.start(argv, stderr=log_file)
+        proc = children.start(argv, stdin=stdin, stderr=log_file)
     role = Role(name, proc, log_path)
     role.reader = threading.Thread(target=_reader, args=(role,), daemon=True)
     role.reader.start()
@@ -240,26 +241,37 @@ def _start_telemetry(cfg: RunConfig, out: Path, started: _Started, config_path: 
 
 def _start_roles(cfg: RunConfig, out: Path, started: _Started, config_path: Path, prefix: list[str],
                  ready: Role | None = None) -> None:
-    """The plant, started while `ready` (the logger) gets ready: its FMU and drives take as long as
-    the hub, and its telemetry waits for the hub (open_client_when_up). Then, with the logger
-    subscribed and the plant's drives on the bus, the controller and, for process faults or a
-    babbling node, the injector (ready)."""
+    """The plant, the controller and, for process faults or a babbling node, the injector,
+    started while `ready` (the logger) gets ready: the plant's FMU and drives take as long as the
+    hub, and its telemetry waits for the hub (open_client_when_up); the controller loads its
+    modules meanwhile, and builds itself and boots the drives once told (a line on its stdin),
+    with the logger subscribed, the plant's drives on the bus and the injector ready."""
     started.plant = _start("plant", children.python_module(
         "plant_fmu", "--config", str(config_path), prefix=prefix), out)
     started.roles.append(started.plant)
-    if ready is not None:
-        _wait_for(ready, "ready", READY_TIMEOUT_S)
-    _wait_for(started.plant, "ready", READY_TIMEOUT_S)
     started.controller = _start("controller", children.python_module(
-        "controller_rt", "--config", str(config_path), prefix=prefix), out)
+        "controller_rt", "--config", str(config_path), "--start-on-stdin", prefix=prefix), out,
+        stdin=subprocess.PIPE)
     started.roles.append(started.controller)
+    injector = None
     if _needs_injector(cfg):
         pids = [f"{r.name}={r.proc.pid}" for r in started.roles + started.telemetry()]
         injector = _start("injector", children.python_module(
             "hil.experiments.injector", "--config", str(config_path),
             *[a for p in pids for a in ("--pid", p)], prefix=prefix), out)
         started.roles.append(injector)
-        _wait_for(injector, "ready", READY_TIMEOUT_S)
+    for role in (ready, started.plant, injector):
+        if role is not None:
+            _wait_for(role, "ready", READY_TIMEOUT_S)
+    _tell_to_start(started.controller)
+
+
+def _tell_to_start(role: Role) -> None:
+    """The line a role started with --start-on-stdin waits for; one that died before it is found
+    by the supervision that follows."""
+    with contextlib.suppress(BrokenPipeError, OSError):
+        role.proc.stdin.write("start\n")
+        role.proc.stdin.close()
 
 
 def _clean_up(cfg: RunConfig, out: Path, started: _Started, failure: str | None) -> str | None:

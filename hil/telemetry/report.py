@@ -20,7 +20,7 @@ from hil.config import PAPER_PERIOD_S
 from hil.errors import RecordingError
 from hil.extras import has
 from hil.indexes import IndexAccumulator
-from hil.plots import PeakTrace, plot_commands, plot_error, plot_theta, plot_xy
+from hil.plots import PeakTrace, draw_figures, plot_commands, plot_error, plot_theta, plot_xy
 from hil.record import CYCLE_DTYPE, merge_roles
 from hil.rt.verdict import InvalidReason, Reason, TimingAccumulator, judge_reasons, verdict_line, verdict_reasons
 from hil.telemetry.codec import ROLES
@@ -217,12 +217,12 @@ def write_report(recording: Path, out_dir: Path, plots: bool = True) -> dict:
         not_drawn = "not drawn: the 'plots' extra is not installed (pip install -e '.[plots]')"
     elif cycles.size:
         name = f"{label} {contour} set {info.get('set', '?')}"
-        plot_xy(out_dir / "contour_xy.png", contour, cycles, label)
-        plot_error(out_dir / "contour_error.png", cycles, f"{name}: contour error")
-        plot_commands(out_dir / "commands.png", cycles, f"{name}: commands")
-        figures = ["contour_xy.png", "contour_error.png", "commands.png"]
-        if plot_theta(out_dir / "theta_hat.png", cycles, f"{name}: θ̂"):
-            figures.append("theta_hat.png")
+        figures = draw_figures([
+            ("contour_xy.png", lambda: plot_xy(out_dir / "contour_xy.png", contour, cycles, label)),
+            ("contour_error.png", lambda: plot_error(out_dir / "contour_error.png", cycles, f"{name}: contour error")),
+            ("commands.png", lambda: plot_commands(out_dir / "commands.png", cycles, f"{name}: commands")),
+            # the longest to draw (eight panels), so the one drawn beside the others
+            ("theta_hat.png", lambda: plot_theta(out_dir / "theta_hat.png", cycles, f"{name}: θ̂"))])
     tmp = out_dir / "indexes.json.tmp"
     tmp.write_text(json.dumps(indexes, indent=2, sort_keys=True, default=str) + "\n")
     tmp.replace(out_dir / "indexes.json")
