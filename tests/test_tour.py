@@ -116,7 +116,7 @@ def test_a_run_watched_live_by_hil_view(tmp_path):
                                 cwd=tmp_path, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
     try:
         assert wait_for_line(log, "waiting for a hub", view, 60), log.read_text()
-        hil(tmp_path, "run", "--controller", "dcarc", "--contour", "circle", "--set", "3", "--duration", "0.5",
+        hil(tmp_path, "run", "--controller", "dcarc", "--contour", "circle", "--set", "3", "--duration", "2",
             "--telemetry", ep, "--out", "results/run")
         assert wait_for_line(log, "ended", view, 30), log.read_text()
     finally:

@@ -30,6 +30,7 @@
 #define _GNU_SOURCE
 #include <errno.h>
 #include <math.h>
+#include <sched.h>
 #include <stdint.h>
 #include <string.h>
 #include <time.h>
@@ -335,6 +336,8 @@ static int collect(ctl *c, int64_t k, int64_t sent, sample *s, int64_t until_ns,
         if (r == 0) {
             if (mono_ns() >= until_ns)
                 return 0;
+            if (wait == 0 && c->mode == MODE_LOCKSTEP)
+                sched_yield();
             continue;
         }
         int i = (f.can_id & (CANIO_EFF_FLAG | CANIO_RTR_FLAG | CANIO_ERR_FLAG)) ? -1 : tpdo_index(c, f.can_id);
@@ -636,7 +639,8 @@ int ctl_run(ctl *c)
                             : c->lockstep_factor * slowest < c->lockstep_floor_ns ? c->lockstep_floor_ns
                             : c->lockstep_factor * slowest)
                 : deadline - c->guard_ns;
-            int got = collect(c, k, t_real, &cur, until, c->mode == MODE_LOCKSTEP ? 0 : t_sync + c->poll_ns);
+            int got = collect(c, k, t_real, &cur, until,
+                              c->mode == MODE_LOCKSTEP ? mono_ns() + LOCKSTEP_POLL_NS : t_sync + c->poll_ns);
             if (got < 0) {
                 err = got;
                 break;

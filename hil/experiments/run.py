@@ -111,8 +111,10 @@ def prepare(cfg: RunConfig, physical: BusConfig, bus: BusConfig | None):
 
     Returns the configuration to run and the schedule's worst-case budget."""
     cfg.validate()
+    ours = not cfg.fmu and not cfg.plant_parameters  # built from this checkout, with our own parameters
     cfg.fmu = resolve_fmu(cfg)
-    GantryFMU(cfg.fmu, parameters=cfg.plant_parameter_values()).close()  # a bad FMU fails here, by name
+    if not ours:
+        GantryFMU(cfg.fmu, parameters=cfg.plant_parameter_values()).close()  # a bad FMU or --param fails here, by name
     split = bus is not None and "," in bus.channel
     if split and (cfg.profile != "classical" or len(bus.channel.split(",")) != 2):
         raise ConfigError(f"bus {bus.spec}: one bus per axis takes two channels and the classical profile "

@@ -29,6 +29,7 @@ from hil.telemetry.views.decimate import DEFAULT_RATE_HZ, bin_width
 
 TICK_S = 0.2          # how often the rings are drained and the batches sent (5 per second)
 END_DRAIN_S = 0.5     # after the roles' end, keep draining this long before closing the bins
+LOOK_AGAIN_S = 0.1    # waiting for a hub or a run: a short lockstep run is over in a second or two
 LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
 
@@ -173,7 +174,7 @@ def _open_hub(endpoints: list[str], stop: _Stop, give_up: float | None):
                 said = True
         if stop.stop:
             return None
-        time.sleep(0.5)
+        time.sleep(LOOK_AGAIN_S)
 
 
 def _run_live(args, bin_s: float, stop: _Stop, deadline: float | None) -> int:
@@ -201,7 +202,7 @@ def _run_live(args, bin_s: float, stop: _Stop, deadline: float | None) -> int:
                     if give_up is not None and time.monotonic() >= give_up:
                         raise TelemetryError(f"no live run on the hub at {', '.join(endpoints)} "
                                              f"in {args.wait:g} s")
-                    time.sleep(0.5)
+                    time.sleep(LOOK_AGAIN_S)
             if run_id is None:
                 return 0
         # subscribe first, then ask for the info: no sample is missed while the query runs

@@ -30,6 +30,7 @@
 #define _GNU_SOURCE
 #include <errno.h>
 #include <math.h>
+#include <sched.h>
 #include <stdatomic.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -827,7 +828,14 @@ int pl_run(pl *p, const double *initial_outputs)
         }
         double t_read = 0;
         double t_start = 0;
-        int n = read_batch(p, batch, wait, &t_read, &t_start);
+        int n = 0;
+        if (p->lockstep) {
+            int64_t poll_end = mono_ns() + LOCKSTEP_POLL_NS;
+            while (!(n = read_batch(p, batch, 0, &t_read, &t_start)) && mono_ns() < poll_end && !p->stop_request)
+                sched_yield();
+        }
+        if (!n)
+            n = read_batch(p, batch, wait, &t_read, &t_start);
         if (n < 0) {
             rc = n;
             break;
