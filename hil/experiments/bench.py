@@ -131,11 +131,15 @@ def lockstep_virtual(cycles: int) -> dict:
     return {"cycles_per_s": _rate(role.cyclic.record())}
 
 
-def lockstep_processes(bus_cfg: BusConfig, cycles: int, out: Path, poll_us: int = 0) -> dict:
+def lockstep_processes(bus_cfg: BusConfig, cycles: int, out: Path, poll_us: int = 0, telemetry: bool = False) -> dict:
+    """A lockstep `hil run` of `cycles` over `bus_cfg`: its cycles/s. Without `telemetry`, what the
+    cycle costs on the bus; with it, beside the logger and the roles' publishers, which share the
+    same CPUs."""
     from hil.experiments import run as hilrun
     from hil.record import load_record
 
-    cfg = RunConfig(duration=cycles * PAPER_PERIOD_S, allow_overload=True, poll_us=poll_us)
+    cfg = RunConfig(duration=cycles * PAPER_PERIOD_S, allow_overload=True, poll_us=poll_us,
+                    telemetry_hub=f"tcp/127.0.0.1:{free_port()}" if telemetry else None)
     cfg, busload = hilrun.prepare(cfg, BusConfig(), bus_cfg)
     hilrun.run(cfg, out, busload)
     return {"cycles_per_s": _rate(load_record(out / "controller.rec"))}
@@ -167,10 +171,13 @@ def bench_lockstep(out: Path, cycles: int = 5000, pings: int = 3000, console=Non
                 if ns:
                     netns.remove(ns)
             ls = lockstep_processes(bus_cfg, cycles, out / f"lockstep-{bus_cfg.interface}")
+            logged = lockstep_processes(bus_cfg, cycles, out / f"lockstep-{bus_cfg.interface}-logged", telemetry=True)
             ls_poll = lockstep_processes(bus_cfg, cycles, out / f"lockstep-{bus_cfg.interface}-poll", poll_us=300)
             results[label + " (polling 300 µs)"] = {"pingpong": pp_poll, "lockstep": ls_poll,
                                                     "ratio": ls_poll["cycles_per_s"] / pp_poll["round_trips_per_s"]}
         results[label] = {"pingpong": pp, "lockstep": ls, "ratio": ls["cycles_per_s"] / pp["round_trips_per_s"]}
+        if bus_cfg.interface != "virtual":
+            results[label]["logged"] = logged
     return results
 
 
@@ -246,12 +253,16 @@ def format_reference(r: dict) -> str:
 
 
 def format_lockstep(results: dict) -> str:
-    lines = ["| transport | ping-pong round trips/s | RTT median µs | lockstep cycles/s | lockstep ÷ ping-pong |",
-             "|---|---|---|---|---|"]
+    lines = ["| transport | ping-pong round trips/s | RTT median µs | lockstep cycles/s | lockstep ÷ ping-pong "
+             "| with the logger: cycles/s | ÷ ping-pong |",
+             "|---|---|---|---|---|---|---|"]
     for label, r in sorted(results.items()):
         pp = r["pingpong"]
+        logged = r.get("logged")
+        with_logger = (f"{logged['cycles_per_s']:.0f} | {logged['cycles_per_s'] / pp['round_trips_per_s']:.2f}"
+                       if logged else "— | —")
         lines.append(f"| {label} | {pp['round_trips_per_s']:.0f} | {pp['rtt_median_us']:.0f} "
-                     f"| {r['lockstep']['cycles_per_s']:.0f} | {r['ratio']:.2f} |")
+                     f"| {r['lockstep']['cycles_per_s']:.0f} | {r['ratio']:.2f} | {with_logger} |")
     return "\n".join(lines)
 
 
@@ -446,7 +457,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--minutes", type=float, default=30.0, help="--soak: how long (default 30)")
     p.add_argument("--period", type=float, default=2e-4,
                    help="--soak, --fidelity: the control period [s] (default 0.0002)")
-    p.add_argument("--cycles", type=int, default=5000)
+    p.add_argument("--cycles", type=int, default=20000)
     p.add_argument("--out", default="results/bench")
     p.add_argument("--to-docs", action="store_true",
                    help="also write the tables, with the machine, the commit and the command, to "
