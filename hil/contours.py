@@ -97,17 +97,29 @@ class Ellipse:
         if a == b:
             return np.abs(np.hypot(px, py) - a)
         phi = self.w * np.asarray(t_hint, float)
-        for _ in range(30):
+        before = None  # phi two iterations back
+        for i in range(NEWTON_ITERATIONS):
             s, c = np.sin(phi), np.cos(phi)
             dx, dy = a * s - px, -b * c - py
             tx, ty = a * c, b * s
             f = dx * tx + dy * ty  # half the derivative of the squared distance
             fp = tx * tx + ty * ty + dx * (-a * s) + dy * (b * c)
             step = f / fp
-            phi = phi - step
+            nxt = phi - step
             if np.max(np.abs(step)) < 1e-15:
+                phi = nxt
                 break
+            if before is not None and np.array_equal(nxt, before):
+                # converged to within an ulp that some points step back and forth across: each point
+                # iterates on its own, so from here every iterate repeats the one two before, and
+                # the last is known by its parity (the same bits as iterating to the end)
+                phi = nxt if (NEWTON_ITERATIONS - 1 - i) % 2 == 0 else phi
+                break
+            before, phi = phi, nxt
         return np.hypot(a * np.sin(phi) - px, -b * np.cos(phi) - py)
+
+
+NEWTON_ITERATIONS = 30  # Ellipse.distance: at most
 
 
 @jitable

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from hil.contours import CIRCLE, ELLIPSE, task_matrices
+from hil.contours import CIRCLE, ELLIPSE, NEWTON_ITERATIONS, get_contour, task_matrices
 
 H = 1e-5  # finite-difference step [s]; central differences err by O(H^2) ~ 1e-10 relative
 
@@ -75,3 +75,31 @@ def test_exact_distance(contour):
     # and slide the hint along the contour: the nearest point must still be found
     got = contour.distance(px, py, t + rng.uniform(-0.01, 0.01, t.size))
     np.testing.assert_allclose(got, np.abs(d), atol=1e-12)
+
+
+def _distance_to_the_end(e, px, py, t_hint):
+    """Ellipse.distance's Newton iteration run to its last iterate: what the early end must equal."""
+    a, b = e.a, e.b
+    px, py, phi = np.asarray(px, float), np.asarray(py, float) - b, e.w * np.asarray(t_hint, float)
+    for _ in range(NEWTON_ITERATIONS):
+        s, c = np.sin(phi), np.cos(phi)
+        dx, dy = a * s - px, -b * c - py
+        tx, ty = a * c, b * s
+        step = (dx * tx + dy * ty) / (tx * tx + ty * ty + dx * (-a * s) + dy * (b * c))
+        phi = phi - step
+        if np.max(np.abs(step)) < 1e-15:
+            break
+    return np.hypot(a * np.sin(phi) - px, -b * np.cos(phi) - py)
+
+
+@pytest.mark.parametrize("noise_m", [1e-6, 1e-4, 1e-2])
+def test_the_ellipse_distance_ends_early_with_the_bits_of_the_whole_iteration(noise_m):
+    """Points a few µm off the ellipse step back and forth across an ulp of phi for ever; the
+    distance stops once every iterate repeats the one two before and takes the last by its parity:
+    the same bits as all 30 iterations, where some points do oscillate."""
+    e = get_contour("ellipse")
+    rng = np.random.default_rng(7)
+    t = rng.uniform(0.0, 50.0, 50_000)
+    x = e.a * np.sin(e.w * t) + rng.normal(0.0, noise_m, t.size)
+    y = -e.b * np.cos(e.w * t) + e.b + rng.normal(0.0, noise_m, t.size)
+    assert np.array_equal(e.distance(x, y, t), _distance_to_the_end(e, x, y, t))
