@@ -19,7 +19,7 @@ static inline int64_t cpu_ns(void) { return clock_ns(CLOCK_THREAD_CPUTIME_ID); }
 /* In lockstep the answer a loop waits for is microseconds away (the other role's law or FMU
  * step): it polls this long, yielding its CPU to whatever else is runnable there, before it
  * blocks, since waking a blocked thread costs tens of µs on a VM. */
-#define LOCKSTEP_POLL_NS 100000
+#define LOCKSTEP_POLL_NS 30000
 
 static inline double real_s(void)
 {
