@@ -42,10 +42,13 @@ def draw_figures(jobs: list[tuple[str, Callable[[], object]]]) -> list[str]:
     pyplot()  # loaded before the fork, never half-imported by another thread
     *here, (last_name, last_draw) = jobs
     pid = os.fork()
-    if pid == 0:  # the child
-        code = 0 if _drawn(last_draw) else 1
-        sys.stderr.flush()
-        os._exit(code)
+    if pid == 0:  # the child: whatever happens (a signal's exception too), it never returns
+        code = 1
+        try:
+            code = 0 if _drawn(last_draw) else 1
+            sys.stderr.flush()
+        finally:
+            os._exit(code)
     try:
         drawn = [name for name, draw in here if _drawn(draw)]
     finally:
