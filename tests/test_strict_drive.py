@@ -75,10 +75,13 @@ def test_a_drive_that_quick_stops_itself_is_detected_within_two_cycles(tmp_path)
     assert node and re.search(rf"EMCY [0-9A-Fx, ]*0x8250[0-9A-Fx, ]* from node {node[1]}\)", reason), reason
     left_at, stop = idx["faults"]["drives_disabled_at"], idx["stop"]["cycle"]
     assert left_at is not None and stop >= left_at["cycle"], (idx["stop"], left_at)
-    # cycles the master held for want of a fresh TPDO cannot show it the state: they do not count
+    # the cycles the master ran with a fresh TPDO after the drive left: one it held for want of a
+    # TPDO cannot show it the state, nor can the ticks a stall of the host skipped (no SYNC went
+    # out, the record has no row); a stall of 3 ms runs out the drives' RPDO deadline by itself
     c = load_record(tmp_path / "controller.rec")
-    held = int(c["held"][(c["k"] >= left_at["cycle"]) & (c["k"] <= stop)].sum())
-    assert stop - left_at["cycle"] - held <= 2, (idx["stop"], left_at, held)
+    after = (c["k"] > left_at["cycle"]) & (c["k"] <= stop)
+    shown = int((after & (c["held"] == 0)).sum())
+    assert shown <= 2, (idx["stop"], left_at, c[["k", "held", "overrun"]][after | (c["k"] == left_at["cycle"])])
 
 
 def lacking(tmp_path, *absent: str) -> str:
