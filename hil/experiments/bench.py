@@ -158,6 +158,7 @@ def bench_lockstep(out: Path, cycles: int = 5000, pings: int = 3000, console=Non
         transports.append((f"socketcan:{name}", BusConfig.parse(f"socketcan:{name}"), None))
     for label, bus_cfg, kind in transports:
         say(f"lockstep bench: {label} ...")
+        logged = None  # the process transports' lockstep beside the logger
         if bus_cfg.interface == "virtual":
             pp = pingpong_threads(bus_cfg, pings)
             ls = lockstep_virtual(cycles)
@@ -176,7 +177,7 @@ def bench_lockstep(out: Path, cycles: int = 5000, pings: int = 3000, console=Non
             results[label + " (polling 300 µs)"] = {"pingpong": pp_poll, "lockstep": ls_poll,
                                                     "ratio": ls_poll["cycles_per_s"] / pp_poll["round_trips_per_s"]}
         results[label] = {"pingpong": pp, "lockstep": ls, "ratio": ls["cycles_per_s"] / pp["round_trips_per_s"]}
-        if bus_cfg.interface != "virtual":
+        if logged is not None:
             results[label]["logged"] = logged
     return results
 

@@ -746,8 +746,8 @@ static void follow_lateness(const pl *p, pl_run_state *r, double late_s)
  * ends with [ns] */
 int64_t pl_lead_after(int64_t lead_ns, int64_t period_us, const double *late_s, int n)
 {
-    static pl p;
-    static pl_run_state r;
+    pl p;
+    pl_run_state r;
     memset(&p, 0, sizeof p);
     memset(&r, 0, sizeof r);
     p.lead_ns = r.lead_ns = lead_ns;
