@@ -444,12 +444,16 @@ def test_a_killed_logger_or_hub_never_stops_the_run(tmp_path, role):
     cycles = 15000  # the run's: 3 s at 0.2 ms
     idx = _hil_run(cfg, tmp_path)
     f = idx["faults"]
-    assert idx["outcome"] == "completed" and idx["cycles"] == cycles  # every cycle, from the roles' records
+    c, p = load_record(tmp_path / "controller.rec"), load_record(tmp_path / "plant.rec")
+    # every cycle, from the roles' records; else what each role recorded, to tell which lost what
+    assert idx["outcome"] == "completed" and idx["cycles"] == cycles, (
+        idx["outcome"], idx["cycles"], len(c), len(p), np.setdiff1d(np.arange(cycles), p["k"])[:8].tolist(),
+        c["k"][c["held"] != 0][:8].tolist(), {k: v for k, v in (idx.get("plant_counts") or {}).items() if v},
+        idx.get("stop"), f["detections"][-6:] if "detections" in f else None)
     assert f"{role} was killed by SIGKILL during the run" in f["telemetry_lost"]
     assert f["faults"][0]["detected_by"] == "supervisor" and f["faults"][0]["detection_latency_s"] < 0.5
     assert idx["timing"]["valid"]
     # the surviving roles lost nothing; the recording reads up to where it was cut
-    c, p = load_record(tmp_path / "controller.rec"), load_record(tmp_path / "plant.rec")
     assert len(c) == cycles and np.array_equal(c["k"], np.arange(cycles)) and len(p) >= cycles
     rec = read_recording(tmp_path / "recording.mcap")
     # how much of it reached the disk before the kill depends on how far the logger had got, which

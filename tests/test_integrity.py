@@ -48,6 +48,7 @@ from hil.telemetry.codec import (
     events_key,
     info_key,
 )
+from hil.telemetry.hub import open_hub
 from hil.telemetry.logger import Logger, Rejected, check_batch
 from hil.telemetry.publisher import Publisher, RoleTelemetry
 from hil.telemetry.recording import read_recording
@@ -402,6 +403,22 @@ def test_credentials_are_private(secure_hub):
     os.chmod(secure_hub["dir"], 0o700)
     with pytest.raises(TelemetryError, match="unix-socket endpoint"):
         Logger("secure", secure_hub["dir"] / "out", listen=[secure_hub["public"]], credentials=path).start()
+
+
+def test_a_killed_hub_leaves_nothing_once_its_starter_removes_the_roles_directory(secure_hub):
+    """The hub's relay (its private socket to the public side) lives in the directory of the
+    roles' socket, which `hil run` made and removes: a hub killed before its own cleanup leaves
+    no directory of its own behind."""
+    hub = open_hub("secure", [secure_hub["public"], secure_hub["hub"]], secure_hub["credentials"])
+    relay = hub.relay_dir
+    try:
+        assert relay.parent == secure_hub["dir"] and (relay / "relay.sock").exists()
+        assert stat.S_IMODE(relay.stat().st_mode) == 0o700
+    finally:
+        hub.session.close()
+        hub.relay.close()  # as a kill would: the relay's directory is not removed by the hub
+    auth.remove_private_dir(secure_hub["dir"])
+    assert not relay.exists()
 
 
 def test_the_hub_refuses_the_intruder_and_serves_readers(tmp_path, reference, secure_hub):

@@ -66,9 +66,10 @@ COMPOSE_DICTIONARY = "/run/hil/users.txt"
 
 # -- private directories ---------------------------------------------------------------------
 
-def private_dir(prefix: str = "hil-") -> Path:
-    """A new directory only this user can enter (0700), under the system's temp directory."""
-    return Path(tempfile.mkdtemp(prefix=prefix))
+def private_dir(prefix: str = "hil-", parent: Path | None = None) -> Path:
+    """A new directory only this user can enter (0700), under `parent` (by default the system's
+    temp directory)."""
+    return Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
 
 
 def check_private_dir(path: Path) -> None:

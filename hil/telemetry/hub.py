@@ -61,7 +61,9 @@ def open_hub(run_id: str, endpoints: list[str], credentials: str | Path | None =
                              f"got only {', '.join(public)}")
     for ep in private:
         check_private_dir(Path(unix_socket_path(ep)).parent)
-    hub = Hub(None, relay_dir=private_dir("hil-relay-"))
+    # beside the roles' socket, in the directory its starter made (hil run's): a hub killed before
+    # it could remove its relay's socket leaves nothing behind once that directory goes
+    hub = Hub(None, relay_dir=private_dir("relay-", Path(unix_socket_path(private[0])).parent))
     try:
         upstream = []
         if public:
