@@ -37,7 +37,8 @@ EVENT_DTYPE = np.dtype([("k", "<i8"), ("stamp_ns", "<i8"), ("can_id", "<u4"), ("
 EV_FRAME, EV_OUTSIDE_WINDOW, EV_SYNC_REPEATED, EV_SYNCS_MISSED, EV_SYNC_SKIPPED, EV_SYNC_IGNORED, EV_RPDO_LENGTH, \
     EV_FMU = range(1, 9)
 COUNTS = ("syncs", "syncs_overtaken", "syncs_missed", "syncs_repeated", "syncs_ignored", "late_rpdo",
-          "rpdo_outside_window", "forwarded", "send_lost", "cpu_ns", "malformed", "overdue_steps", "lead_ns")
+          "rpdo_outside_window", "forwarded", "send_lost", "cpu_ns", "malformed", "overdue_steps", "lead_ns",
+          "python_late")
 
 _i32, _i64, _u32, _d, _p = ctypes.c_int32, ctypes.c_int64, ctypes.c_uint32, ctypes.c_double, ctypes.c_void_p
 _pair = _i32 * 2
@@ -65,7 +66,8 @@ class _Pl(ctypes.Structure):
                 ("rows", _p), ("events", _p), ("notify_fd", _i32), ("stop_request", _i32), ("k", _i64),
                 ("last_rpdo_us", _i64 * MAX_NODES), ("last_sync_us", _i64 * MAX_NODES), ("seen_us", _i64),
                 ("counts", _i64 * 16),
-                ("fmu_status", _i32), ("outputs", _d * 8)]
+                ("fmu_status", _i32), ("outputs", _d * 8), ("frames_handed", ctypes.c_uint64),
+                ("frames_done", ctypes.c_uint64)]
 
 
 def _load():
@@ -189,6 +191,16 @@ class NativeLoop:
     @property
     def k(self) -> int:
         return int(self._p.k)
+
+    @property
+    def frames_handed(self) -> int:
+        """Frames the loop has handed over so far (read before taking the events)."""
+        return int(self._p.frames_handed)
+
+    def acted_on(self, handed: int) -> None:
+        """Python has acted on the first `handed` frames and set the nodes from them: a lockstep
+        loop answers its next SYNC only then (cycle.c await_python)."""
+        self._p.frames_done = handed
 
     def counts(self) -> dict[str, int]:
         return {name: int(self._p.counts[i]) for i, name in enumerate(COUNTS)}

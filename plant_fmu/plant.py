@@ -197,6 +197,7 @@ class Plant:
         self._native: NativeLoop | None = None  # the cyclic path in C (native.py)
         self._late_open = False  # the native loop's last row had no RPDO
         self._pushed: tuple | None = None
+        self._handed = 0  # frames the native loop had handed over at the last drain
         self.cycle_in = "python"
 
     # -- set-up --------------------------------------------------------------------------------
@@ -613,6 +614,7 @@ class Plant:
                 if self._watch:
                     self.check_timers(wall_us if self._realtime else self._sync_us)
                 self._push_nodes()
+                loop.acted_on(self._handed)
                 if end is not None and now > end:
                     raise TimeoutError(f"plant: no end of run within {timeout} s")
                 if self.exit_on_stop and self.was_operational and all(n.nmt_state == cia.STOPPED for n in self.nodes):
@@ -627,6 +629,7 @@ class Plant:
 
     def _drain_native(self) -> None:
         loop = self._native
+        self._handed = loop.frames_handed  # before the events: all of these are in the ring
         for e in loop.events.read():
             self._native_event(e)
         rows = loop.rows.read()
@@ -811,7 +814,9 @@ class Plant:
         """What the plant tells `hil run` at the end: counts, what it injected and detected, how
         its drives ended."""
         loop = {"cycle_in": self.cycle_in, "cpu_share": self._native.cpu_share if self._native else None,
-                "lead_us": self._native.counts()["lead_ns"] / 1e3 if self._native else None}
+                "lead_us": self._native.counts()["lead_ns"] / 1e3 if self._native else None,
+                # lockstep: SYNCs answered before Python had acted on the frames handed to it
+                "python_late": self._native.counts()["python_late"] if self._native else None}
         return {"cycles": self.k, "counts": self.counts, "detections": self.detections.to_list(), "loop": loop,
                 "disabled_at": self.disabled_at, "injected": self.faults.injected,
                 "drive_states": self.drive_states(),

@@ -224,9 +224,11 @@ def logged_run(out, run_id, cfg, c, p, listen, *, roles_connect=None, credential
 
 
 # ("recording", "events") counts the logger's own liveliness events too, and a role's `gone` may
-# come after the end of a `hil run`'s recording; tests compare the roles' events instead
+# come after the end of a `hil run`'s recording; tests compare the roles' events instead. A loop
+# in C has its own share of its core each run
 VOLATILE = {("recording", "path"), ("recording", "queue_high_water"), ("recording", "logger_memory"),
-            ("recording", "events"), ("bus", "netns"), ("config",), ("rejected",)}
+            ("recording", "events"), ("bus", "netns"), ("config",), ("rejected",),
+            ("loops", "controller", "cpu_share"), ("loops", "plant", "cpu_share")}
 
 
 def role_events(path: Path) -> list[tuple[str, str]]:

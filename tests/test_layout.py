@@ -128,3 +128,20 @@ def test_no_import_cycle_at_module_level():
     # a package's __init__ importing its own modules is not a cycle of the layout
     cycles = [c for c in cycles if not all(x.startswith(c[0] + ".") or x == c[0] for x in c)]
     assert not cycles, "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_every_c_source_and_header_is_in_the_installed_packages():
+    """A non-editable install (the Dockerfile's `pip install .`) ships the C the roles build on
+    first use: each .c and .h of the packages matches a package-data glob of pyproject.toml,
+    else the loops silently fall back to the Python cycle there."""
+    import fnmatch
+    import tomllib
+
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    missing = []
+    for package in PACKAGES:
+        for path in sorted((ROOT / package).rglob("*.[ch]")):
+            rel = path.relative_to(ROOT / package).as_posix()
+            if not any(fnmatch.fnmatch(rel, glob) for glob in data.get(package, [])):
+                missing.append(f"{package}/{rel}")
+    assert not missing, f"not in [tool.setuptools.package-data]: {missing}"

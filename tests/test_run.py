@@ -173,17 +173,24 @@ def test_no_bench_socket_on_a_non_loopback_address(tmp_path):
     inside the run's private namespace, where the roles' CAN sockets live, loopback is the only
     interface there is, so a socket bound to any address there cannot reach another machine."""
     port = free_port()
-    cfg = RunConfig(duration=4.0, telemetry_hub=f"tcp/127.0.0.1:{port}")
+    cfg = RunConfig(duration=10.0, telemetry_hub=f"tcp/127.0.0.1:{port}")
     cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
     seen = {}
 
     def watch(procs):
         def go():
-            time.sleep(2.0)  # booted and cycling
+            # looked at until the hub and both roles' CAN sockets are there: a lockstep run in C
+            # may be over within a second of its start
             pids = [p.pid for p in procs.values()] + [os.getpid()]
-            seen["sockets"] = _bench_sockets(pids)
             ns = cfg.bus["netns"]
-            seen["ns_sockets"] = _bench_sockets(pids, ns)
+            while True:
+                seen["sockets"] = _bench_sockets(pids)
+                seen["ns_sockets"] = _bench_sockets(pids, ns)
+                seen["full"] = (any(f"127.0.0.1:{port}" in a for a, _ in seen["sockets"])
+                                and len({pid for _, pid in seen["ns_sockets"]}) >= 2)
+                if seen["full"] or all(p.poll() is not None for p in procs.values()):
+                    break
+                time.sleep(0.05)
             seen["ns_links"] = subprocess.run(["ip", "netns", "exec", ns, "ip", "-o", "link", "show"],
                                               capture_output=True, text=True).stdout
         t = threading.Thread(target=go, daemon=True)
@@ -206,22 +213,25 @@ def test_no_bench_socket_on_a_non_loopback_address(tmp_path):
 def test_killing_the_logger_over_udp_multicast_leaves_the_run_going_and_a_readable_recording(tmp_path):
     """Telemetry is not in the control path (issue 12): the logger dies, the run completes with
     its indexes from the roles' own records, and names what was lost."""
+    from hil.faults import parse_spec
     from hil.telemetry.recording import read_recording
 
-    cfg = RunConfig(duration=3.0, telemetry_hub=f"tcp/127.0.0.1:{free_port()}")
+    # killed by the run's injector 2 s into 3 s of lockstep, by the run's own cycles: a wall-clock
+    # kill may come after a lockstep run in C is over
+    cfg = RunConfig(duration=3.0, telemetry_hub=f"tcp/127.0.0.1:{free_port()}",
+                    faults=[parse_spec("kill:role=logger,at=2.0").to_dict()])
     cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
-
-    def kill_logger(procs):
-        def go():
-            time.sleep(1.5)
-            procs["logger"].kill()
-        threading.Thread(target=go, daemon=True).start()
-
-    idx = hilrun.run(cfg, tmp_path, busload, on_start=kill_logger)
-    assert idx["outcome"] == "completed" and idx["cycles"] == cfg.cycles
+    try:
+        idx = hilrun.run(cfg, tmp_path, busload)
+    except hilrun.RunError as exc:
+        assert exc.indexes is not None, str(exc)
+        idx = exc.indexes
+    assert idx["outcome"] == "completed" and idx["cycles"] == cfg.cycles, (idx["outcome"], idx["cycles"])
     assert "logger was killed by SIGKILL during the run" in idx["faults"]["telemetry_lost"]
     rec = read_recording(tmp_path / "recording.mcap")
-    assert rec.controller.size > 1000 and rec.plant.size > 1000  # what was flushed before the kill
+    # what was flushed before the kill (a chunk every FLUSH_EVERY_S): at least one, no gap
+    assert 0 < rec.controller.size <= cfg.cycles and rec.plant.size > 0
+    assert np.array_equal(rec.controller["k"], np.arange(rec.controller.size))
     assert main(["report", str(tmp_path / "recording.mcap"), "--out", str(tmp_path / "offline")]) == 0
     assert (tmp_path / "offline" / "report.md").exists()
 

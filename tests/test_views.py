@@ -249,10 +249,15 @@ def listeners(pids) -> list[str]:
 
 
 def real_run(out: Path, run_id: str, hub_port: int, duration: float, mode: str = "lockstep", on_start=None):
-    """One run through the bench's supervisor, udp_multicast in a private namespace."""
+    """One run through the bench's supervisor, udp_multicast in a private namespace. A realtime
+    one has the safety envelope lifted: these tests are about the views, and a stall of this
+    machine must not end the run they watch."""
+    from busrig import NO_ENVELOPE
+
     from hil.experiments import run as hilrun
 
-    cfg = RunConfig(duration=duration, telemetry_hub=f"tcp/127.0.0.1:{hub_port}", mode=mode)
+    cfg = RunConfig(duration=duration, telemetry_hub=f"tcp/127.0.0.1:{hub_port}", mode=mode,
+                    envelope=NO_ENVELOPE if mode == "realtime" else {})
     cfg.run_id = run_id
     cfg, busload = hilrun.prepare(cfg, BusConfig(), BusConfig.parse("udp_multicast"))
     return hilrun.run(cfg, out, busload, on_start=on_start)
@@ -565,7 +570,12 @@ def test_a_foxglove_client_receives_the_recorded_values(foxglove_run):
     bins: dict[tuple, list] = {}
     for _lt, msg in got["messages"]:
         bins.setdefault((msg["bin_first_k"], msg["bin_last_k"]), []).append(msg)
-    all_bins = np.unique(np.floor(rows["t"] / bin_width(DEFAULT_RATE_HZ) + 1e-9)).size
+    # from the first bin the view saw: a lockstep run in C may be cycling before the view has
+    # subscribed, and what it sends from then on is what the view promises
+    first = min(k0 for k0, _ in bins)
+    assert first < rows["k"][-1] // 2, f"the view saw only the run's last bins (from k {first})"
+    later = rows["t"][rows["k"] >= first]
+    all_bins = np.unique(np.floor(later / bin_width(DEFAULT_RATE_HZ) + 1e-9)).size
     complete = compared = 0
     for (k0, k1), msgs in sorted(bins.items()):
         sel = rows[by_k[k0]:by_k[k1] + 1]
@@ -680,11 +690,11 @@ def test_rerun_web_viewer_in_headless_chromium_shows_the_plots_during_a_run(tmp_
             t.start()
             seen["thread"] = t
 
-        # lockstep (as fast as the bus allows, ~3000 cycles/s): realtime runs trip the controller's
-        # safety envelope on a loaded machine, and this test is about the viewer, not the timing.
-        # Long enough for the slowest screenshot; the watcher ends it by SIGTERM once the plots show.
+        # realtime, so that the run lasts as long as it says whatever the speed of its loops (a
+        # lockstep run in C is over in seconds): long enough for the slowest screenshot; the
+        # watcher ends it by SIGTERM once the plots show
         try:
-            idx = real_run(tmp_path / "run", run_id, hub, 60.0, on_start=watch)
+            idx = real_run(tmp_path / "run", run_id, hub, 60.0, mode="realtime", on_start=watch)
         except RunError as exc:
             assert "stopped by SIGTERM" in str(exc) and "png" in seen, exc
             idx = exc.indexes
@@ -705,9 +715,10 @@ def test_rerun_web_viewer_in_headless_chromium_shows_the_plots_during_a_run(tmp_
 
 @needs_root
 def test_attaching_and_detaching_views_mid_run_loses_no_sample(tmp_path):
-    """A lockstep run (10 s of cycles, ~15 s): a Rerun view attaches after 1.5 s and is stopped 1 s
-    after it started watching; a Foxglove view then attaches with a client that subscribes and never
-    reads (stuck) until the end. The run's recording has every sample."""
+    """A realtime run of 10 s (its length whatever the speed of its loops): a Rerun view attaches
+    after 1.5 s and is stopped 1 s after it started watching; a Foxglove view then attaches with a
+    client that subscribes and never reads (stuck) until the end. The run's recording has every
+    sample."""
     import websockets.sync.client as wsc
 
     hub = free_port()
@@ -752,7 +763,7 @@ def test_attaching_and_detaching_views_mid_run_loses_no_sample(tmp_path):
         seen["thread"] = t
 
     try:
-        idx = real_run(tmp_path / "run", run_id, hub, 10.0, on_start=watch)
+        idx = real_run(tmp_path / "run", run_id, hub, 10.0, mode="realtime", on_start=watch)
         seen["thread"].join(30)
     finally:
         rcs = [v.stop() for v in views]

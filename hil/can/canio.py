@@ -1,6 +1,6 @@
-"""The C side of a python-can bus (canio.h), for a loop in C: hostbus and SocketCAN have one;
-other buses (udp_multicast, virtual, a bus that injects faults or splits the axes) do not, and
-their roles run the cycle in Python."""
+"""The C side of a python-can bus (canio.h), for a loop in C: hostbus, SocketCAN and
+udp_multicast have one; the others (virtual, a bus that injects faults or splits the axes) do
+not, and their roles run the cycle in Python."""
 from __future__ import annotations
 
 import ctypes
@@ -13,6 +13,7 @@ from hil import native
 from hil.can.hostbus import HostBus
 
 SOURCES = [Path(__file__).with_name("socketcan.c")]
+UDP_SOURCES = [Path(__file__).with_name("udp_multicast.c")]
 
 
 class CanIo(NamedTuple):
@@ -41,6 +42,42 @@ class _SocketcanIo:
             self.ctx = None
 
 
+class _UdpMulticastIo:
+    """udp_multicast.c on the socket python-can's UdpMulticastBus opened and joined."""
+
+    def __init__(self, bus):
+        lib = native.load("udp_multicast", UDP_SOURCES)
+        lib.uc_open.restype = ctypes.c_void_p
+        lib.uc_open.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_int)
+        lib.uc_free.argtypes = (ctypes.c_void_p,)
+        lib.uc_counts.argtypes = (ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint64 * 3))
+        self._lib = lib
+        mc = bus._multicast  # python-can's GeneralPurposeUdpMulticastBus: its socket, group and port
+        self.ctx = lib.uc_open(mc._socket.fileno(), mc.group.encode(), int(mc.port),
+                               int(bus.protocol == can.CanProtocol.CAN_FD))
+        if not self.ctx:
+            raise OSError(f"udp_multicast: group {mc.group!r} is no IPv4 or IPv6 address")
+        self.bus = bus
+
+    def counts(self) -> dict[str, int]:
+        """Datagrams lost on send, received ones that were no frame, own echoes dropped."""
+        out = (ctypes.c_uint64 * 3)()
+        self._lib.uc_counts(self.ctx, ctypes.byref(out))
+        return dict(zip(("send_lost", "malformed", "echoes"), map(int, out)))
+
+    def __del__(self):
+        if getattr(self, "ctx", None):
+            self._lib.uc_free(self.ctx)
+            self.ctx = None
+
+
+def _udp_multicast(bus) -> bool:
+    # python-can's own class with the attributes this version has; another version runs the
+    # cycle in Python rather than guess at its internals
+    return (type(bus).__name__ == "UdpMulticastBus" and type(bus).__module__ == "can.interfaces.udp_multicast.bus"
+            and hasattr(getattr(bus, "_multicast", None), "_socket"))
+
+
 def canio_for(bus) -> CanIo | None:
     """The bus's C side, or None where it has none."""
     if type(bus) is HostBus:
@@ -49,4 +86,8 @@ def canio_for(bus) -> CanIo | None:
         io = _SocketcanIo(bus)
         send, recv, recv_batch = (native.address(io._lib, f) for f in ("sc_send", "sc_recv", "sc_recv_batch"))
         return CanIo(io.ctx, send, recv, recv_batch, io)
+    if _udp_multicast(bus):
+        udp = _UdpMulticastIo(bus)
+        send, recv, recv_batch = (native.address(udp._lib, f) for f in ("uc_send", "uc_recv", "uc_recv_batch"))
+        return CanIo(udp.ctx, send, recv, recv_batch, udp)
     return None

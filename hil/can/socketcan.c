@@ -13,6 +13,7 @@
 #include <time.h>
 
 #include "canio.h"
+#include "sockstamp.h"
 
 #define CAN_MTU 16
 #define CANFD_MTU 72
@@ -88,7 +89,7 @@ int sc_recv(void *ctx, canio_frame *f, int64_t timeout_ns)
     sc_io *s = ctx;
     for (;;) {
         uint8_t buf[CANFD_MTU];
-        char control[CMSG_SPACE(sizeof(struct timespec))];
+        char control[SOCKSTAMP_CONTROL];
         struct iovec iov = {.iov_base = buf, .iov_len = sizeof buf};
         struct msghdr mh = {.msg_iov = &iov, .msg_iovlen = 1, .msg_control = control,
                             .msg_controllen = sizeof control};
@@ -119,19 +120,7 @@ int sc_recv(void *ctx, canio_frame *f, int64_t timeout_ns)
             continue;
         f->lost = 0;
         memcpy(f->data, buf + 8, f->len);
-        f->stamp_ns = 0;
-        for (struct cmsghdr *c = CMSG_FIRSTHDR(&mh); c; c = CMSG_NXTHDR(&mh, c)) {
-            if (c->cmsg_level == SOL_SOCKET && c->cmsg_type == SCM_TIMESTAMPNS) {
-                struct timespec ts;
-                memcpy(&ts, CMSG_DATA(c), sizeof ts);
-                f->stamp_ns = (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
-            }
-        }
-        if (!f->stamp_ns) {
-            struct timespec ts;
-            clock_gettime(CLOCK_REALTIME, &ts);
-            f->stamp_ns = (int64_t)ts.tv_sec * 1000000000 + ts.tv_nsec;
-        }
+        f->stamp_ns = sockstamp_ns(&mh);
         return 1;
     }
 }

@@ -103,7 +103,7 @@ typedef struct {  /* plant_fmu.native.EVENT_DTYPE */
 enum { EV_FRAME = 1, EV_OUTSIDE_WINDOW, EV_SYNC_REPEATED, EV_SYNCS_MISSED, EV_SYNC_SKIPPED, EV_SYNC_IGNORED,
        EV_RPDO_LENGTH, EV_FMU };
 enum { C_SYNCS, C_SKIPPED, C_MISSED, C_REPEATED, C_IGNORED, C_LATE_RPDO, C_OUTSIDE_WINDOW, C_FORWARDED,
-       C_SEND_LOST, C_CPU_NS, C_MALFORMED, C_OVERDUE_STEPS, C_LEAD_NS, C_N = 16 };
+       C_SEND_LOST, C_CPU_NS, C_MALFORMED, C_OVERDUE_STEPS, C_LEAD_NS, C_PYTHON_LATE, C_N = 16 };
 
 typedef struct {
     canio io;
@@ -142,6 +142,9 @@ typedef struct {
     int64_t counts[C_N];
     int32_t fmu_status;
     double outputs[8];            /* enc_x, enc_y, x, y, vx, vy, force_x, force_y at the last SYNC */
+    /* frames handed to Python (EV_FRAME), and how many of them Python has acted on: it sets the
+     * nodes from them, then stores here the count it read before taking the events */
+    _Atomic uint64_t frames_handed, frames_done;
 } pl;
 
 typedef struct {  /* the loop's own */
@@ -204,6 +207,8 @@ static void event(pl *p, int kind, int64_t k, const canio_frame *f, int64_t valu
         memcpy(e.data, f->data, e.len);
     }
     ring_push(p->events, &e);
+    if (kind == EV_FRAME)
+        atomic_fetch_add_explicit(&p->frames_handed, 1, memory_order_release);
     if (kind == EV_FRAME && p->notify_fd >= 0) {
         uint64_t one = 1;
         if (write(p->notify_fd, &one, sizeof one) < 0) { /* the counter is set already */ }
@@ -525,6 +530,33 @@ static int overdue_step(pl *p, pl_run_state *r)
     return 0;
 }
 
+/* Lockstep: the drives' state machines run in Python (the controlwords, NMT, SDO the loop hands
+ * over). Before a SYNC is answered, Python has acted on every frame handed to it and set the
+ * nodes, so that the TPDO says the state after them as a drive's does at its next SYNC, whatever
+ * the two threads' loads: a lockstep run's end phase and state changes are the same each time.
+ * A Python side slower than LOCKSTEP_PYTHON_WAIT_NS is counted, and the SYNC answered. */
+#define LOCKSTEP_PYTHON_WAIT_NS 50000000
+static void await_python(pl *p)
+{
+    uint64_t want = atomic_load_explicit(&p->frames_handed, memory_order_acquire);
+    if (atomic_load_explicit(&p->frames_done, memory_order_acquire) >= want)
+        return;
+    int64_t start = mono_ns();
+    while (atomic_load_explicit(&p->frames_done, memory_order_acquire) < want && !p->stop_request) {
+        int64_t now = mono_ns();
+        if (now - start > LOCKSTEP_PYTHON_WAIT_NS) {
+            p->counts[C_PYTHON_LATE]++;
+            return;
+        }
+        if (now - start < LOCKSTEP_POLL_NS) {
+            sched_yield();
+        } else {
+            struct timespec ts = {0, 20000};
+            nanosleep(&ts, NULL);
+        }
+    }
+}
+
 /* SYNC: latch, TPDOs, the torque in force from now, the FMU on, the record. 0, or -errno. */
 static int on_sync(pl *p, pl_run_state *r, const canio_frame *f, double t_read)
 {
@@ -535,6 +567,10 @@ static int on_sync(pl *p, pl_run_state *r, const canio_frame *f, double t_read)
             r->live[i].pending = 0;
             event(p, EV_FRAME, p->k, &r->live[i].held, 1);
         }
+    }
+    if (p->lockstep) {
+        await_python(p);
+        take_nodes(p, r);
     }
     if (!any_operational(r, n)) {
         p->counts[C_IGNORED]++;
