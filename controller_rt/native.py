@@ -248,6 +248,9 @@ class NativeMaster:
                 if progress is not None and self.k >= next_progress:
                     progress(self.k)
                     next_progress += progress_every
+            # the loop may have ended after the drain above and before is_alive() looked: what it
+            # pushed meanwhile (a run's last cycles) is read only now
+            self._drain()
         except BaseException:
             c.stop_request = 1  # Ctrl-C: the loop ends the run (Shutdown) and returns
             thread.join(5.0)

@@ -132,3 +132,45 @@ def test_the_cold_start_is_in_step_by_the_10th_sync(tmp_path):
     first = int(k[0])
     print("held in the first 20 cycles:", k[:20][held[:20]].tolist(), idx["timing"].get("invalid_reasons"))
     assert not held[(k >= first + 9) & (k < first + 20)].any()
+
+
+def test_the_master_keeps_the_rows_its_loop_pushed_after_python_last_looked(tmp_path):
+    """The controller's loop in C may end while its Python side is busy with the last rows it
+    took (here a publisher that takes 0.5 s the first time, during which a short lockstep run is
+    over): what the loop pushed meanwhile still reaches the record, every cycle of it."""
+    import threading
+    import time
+
+    from controller_rt.controller import ControllerRole
+    from controller_rt.native import NativeMaster
+
+    channel = f"drain-{uuid.uuid4().hex[:8]}"
+    cfg = RunConfig(profile="fd", mode="lockstep", duration=1.0, out=str(tmp_path), telemetry_hub=None,
+                    bus=BusConfig(interface="hostbus", channel=channel).to_dict()).validate()
+    plant = Plant(cfg, bus=open_bus(BusConfig(**cfg.bus)))
+    plant.exit_on_stop = True
+    plant.open()
+    serve = threading.Thread(target=plant.serve, kwargs=dict(timeout=60), daemon=True)
+    serve.start()
+    slow_once = []
+
+    def slow_publisher(rows):
+        if not slow_once:
+            slow_once.append(rows.size)
+            time.sleep(0.5)
+
+    role = ControllerRole(cfg, bus=open_bus(BusConfig(**cfg.bus)), close_bus=True)
+    try:
+        assert isinstance(role.cyclic, NativeMaster), "the controller's cyclic path in C did not build"
+
+        def enabled():
+            role.cyclic.publish_rows = slow_publisher
+
+        role.run(on_enabled=enabled)
+    finally:
+        serve.join(10)
+        plant.close()
+    rows = role.cyclic.record()
+    assert slow_once and slow_once[0] < cfg.cycles  # the run was still going when it was slow
+    assert rows.size == cfg.cycles and np.array_equal(rows["k"], np.arange(cfg.cycles))
+    assert load_record(tmp_path / "controller.rec").size == cfg.cycles
