@@ -346,6 +346,7 @@ int uc_send(void *ctx, const canio_frame *f, int64_t timeout_ns)
     /* the send time: it also tells this side's datagrams from a member's identical frame */
     double stamp = real_s();
     uc_sent *own = &u->own[u->next_own];
+    own->used = 0;  /* the oldest slot: an echo not back by now is not coming */
     int size = pack(f, stamp, own->bytes);
     int64_t end = 0;
     for (;;) {
