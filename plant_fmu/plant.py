@@ -813,10 +813,11 @@ class Plant:
     def done_report(self) -> dict:
         """What the plant tells `hil run` at the end: counts, what it injected and detected, how
         its drives ended."""
+        native = self._native.counts() if self._native else {}
         loop = {"cycle_in": self.cycle_in, "cpu_share": self._native.cpu_share if self._native else None,
-                "lead_us": self._native.counts()["lead_ns"] / 1e3 if self._native else None,
+                "lead_us": native["lead_ns"] / 1e3 if native else None,
                 # lockstep: SYNCs answered before Python had acted on the frames handed to it
-                "python_late": self._native.counts()["python_late"] if self._native else None}
+                "python_late": native.get("python_late")}
         return {"cycles": self.k, "counts": self.counts, "detections": self.detections.to_list(), "loop": loop,
                 "disabled_at": self.disabled_at, "injected": self.faults.injected,
                 "drive_states": self.drive_states(),

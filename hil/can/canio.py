@@ -50,7 +50,6 @@ class _UdpMulticastIo:
         lib.uc_open.restype = ctypes.c_void_p
         lib.uc_open.argtypes = (ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_int)
         lib.uc_free.argtypes = (ctypes.c_void_p,)
-        lib.uc_counts.argtypes = (ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint64 * 3))
         self._lib = lib
         mc = bus._multicast  # python-can's GeneralPurposeUdpMulticastBus: its socket, group and port
         self.ctx = lib.uc_open(mc._socket.fileno(), mc.group.encode(), int(mc.port),
@@ -58,12 +57,6 @@ class _UdpMulticastIo:
         if not self.ctx:
             raise OSError(f"udp_multicast: group {mc.group!r} is no IPv4 or IPv6 address")
         self.bus = bus
-
-    def counts(self) -> dict[str, int]:
-        """Datagrams lost on send, received ones that were no frame, own echoes dropped."""
-        out = (ctypes.c_uint64 * 3)()
-        self._lib.uc_counts(self.ctx, ctypes.byref(out))
-        return dict(zip(("send_lost", "malformed", "echoes"), map(int, out)))
 
     def __del__(self):
         if getattr(self, "ctx", None):

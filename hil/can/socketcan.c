@@ -13,7 +13,7 @@
 #include <time.h>
 
 #include "canio.h"
-#include "sockstamp.h"
+#include "sockio.h"
 
 #define CAN_MTU 16
 #define CANFD_MTU 72
@@ -55,33 +55,10 @@ int sc_send(void *ctx, const canio_frame *f, int64_t timeout_ns)
     }
     if (!(f->can_id & CANIO_RTR_FLAG))
         memcpy(buf + 8, f->data, f->len);
-    int64_t end = 0;
-    for (;;) {
-        ssize_t n = send(s->fd, buf, size, MSG_DONTWAIT);
-        if (n == (ssize_t)size)
-            return 0;
-        if (n < 0 && errno == EINTR)
-            continue;
-        if (n < 0 && (errno == EAGAIN || errno == ENOBUFS) && timeout_ns != 0) {
-            struct timespec now;
-            clock_gettime(CLOCK_MONOTONIC, &now);
-            int64_t t = (int64_t)now.tv_sec * 1000000000 + now.tv_nsec;
-            if (!end)
-                end = t + timeout_ns;
-            int64_t left = timeout_ns < 0 ? -1 : end - t;
-            if (timeout_ns < 0 || left > 0) {
-                struct pollfd p = {.fd = s->fd, .events = POLLOUT};
-                struct timespec ts = {.tv_sec = left / 1000000000, .tv_nsec = left % 1000000000};
-                ppoll(&p, 1, left < 0 ? NULL : &ts, NULL);
-                continue;
-            }
-        }
-        if (n < 0 && (errno == EAGAIN || errno == ENOBUFS)) {
-            s->lost++;
-            return 1;
-        }
-        return n < 0 ? -errno : -EIO;
-    }
+    int r = sock_send(s->fd, buf, size, NULL, 0, timeout_ns);
+    if (r == 1)
+        s->lost++;
+    return r;
 }
 
 int sc_recv(void *ctx, canio_frame *f, int64_t timeout_ns)

@@ -20,7 +20,7 @@
 
 #include "canio.h"
 #include "clocks.h"
-#include "sockstamp.h"
+#include "sockio.h"
 
 #define UC_MAX_DATAGRAM 4096  /* python-can's receive buffer (max_buffer) */
 #define UC_OWN 64             /* own datagrams whose echo has not come back yet */
@@ -160,32 +160,7 @@ static uint64_t be(const uint8_t *p, int n)
     return v;
 }
 
-/* A string's bytes (*s, *n); 0 if the next value is no string. */
-static int read_str(reader *r, const uint8_t **s, size_t *n)
-{
-    if (!need(r, 1))
-        return 0;
-    uint8_t t = *r->p++;
-    size_t len;
-    if ((t & 0xe0) == 0xa0) {
-        len = t & 0x1f;
-    } else if (t == 0xd9 && need(r, 1)) {
-        len = *r->p++;
-    } else if (t == 0xda && need(r, 2)) {
-        len = (size_t)be(r->p, 2);
-        r->p += 2;
-    } else {
-        return 0;
-    }
-    if (!need(r, len))
-        return 0;
-    *s = r->p;
-    *n = len;
-    r->p += len;
-    return 1;
-}
-
-enum { V_NIL, V_BOOL, V_INT, V_FLOAT, V_BYTES };
+enum { V_NIL, V_BOOL, V_INT, V_FLOAT, V_BYTES, V_STR };
 
 typedef struct {
     int type;
@@ -210,18 +185,12 @@ static int read_value(reader *r, value *v)
     } else if (t == 0xc2 || t == 0xc3) {
         v->type = V_BOOL;
         v->i = t == 0xc3;
-    } else if (t >= 0xcc && t <= 0xcf) {  /* uint 8..64 */
-        int n = 1 << (t - 0xcc);
-        if (!need(r, (size_t)n))
-            return 0;
-        v->i = (int64_t)be(r->p, n);
-        r->p += n;
-    } else if (t >= 0xd0 && t <= 0xd3) {  /* int 8..64 */
-        int n = 1 << (t - 0xd0);
+    } else if (t >= 0xcc && t <= 0xd3) {  /* uint 8..64 (0xcc..0xcf), int 8..64 (0xd0..0xd3) */
+        int n = 1 << ((t - 0xcc) & 3);
         if (!need(r, (size_t)n))
             return 0;
         uint64_t u = be(r->p, n);
-        v->i = n == 8 ? (int64_t)u : (int64_t)(u << (64 - 8 * n)) >> (64 - 8 * n);
+        v->i = t <= 0xcf || n == 8 ? (int64_t)u : (int64_t)(u << (64 - 8 * n)) >> (64 - 8 * n);
         r->p += n;
     } else if (t == 0xca || t == 0xcb) {  /* float 32, 64: only skipped (the time stamp) */
         size_t n = t == 0xca ? 4 : 8;
@@ -245,7 +214,7 @@ static int read_value(reader *r, value *v)
         }
         if (!need(r, n))
             return 0;
-        v->type = V_BYTES;  /* bin, or a str (the channel's name) */
+        v->type = t == 0xc4 || t == 0xc5 ? V_BYTES : V_STR;  /* bin (the data), str (a key, the channel) */
         v->bytes = r->p;
         v->n = n;
         r->p += n;
@@ -278,17 +247,17 @@ static int unpack(const uint8_t *buf, size_t size, canio_frame *f)
     const uint8_t *data = NULL;
     size_t n_data = 0;
     for (size_t e = 0; e < entries; e++) {
-        const uint8_t *k;
-        size_t kn;
-        value v = {V_NIL, 0, NULL, 0};
-        if (!read_str(&r, &k, &kn) || !read_value(&r, &v))
+        value key = {V_NIL, 0, NULL, 0}, v = {V_NIL, 0, NULL, 0};
+        if (!read_value(&r, &key) || key.type != V_STR || !read_value(&r, &v))
             return 0;
+        const uint8_t *k = key.bytes;
+        size_t kn = key.n;
         int flag = v.type == V_BOOL && v.i;
         if (key_is(k, kn, "arbitration_id") && v.type == V_INT)
             id = v.i;
         else if (key_is(k, kn, "dlc") && v.type == V_INT)
             dlc = v.i;
-        else if (key_is(k, kn, "data") && v.type == V_BYTES)
+        else if (key_is(k, kn, "data") && (v.type == V_BYTES || v.type == V_STR))
             data = v.bytes, n_data = v.n;
         else if (key_is(k, kn, "is_extended_id"))
             ext = flag;
@@ -348,35 +317,15 @@ int uc_send(void *ctx, const canio_frame *f, int64_t timeout_ns)
     uc_sent *own = &u->own[u->next_own];
     own->used = 0;  /* the oldest slot: an echo not back by now is not coming */
     int size = pack(f, stamp, own->bytes);
-    int64_t end = 0;
-    for (;;) {
-        ssize_t n = sendto(u->fd, own->bytes, (size_t)size, MSG_DONTWAIT, (struct sockaddr *)&u->dest, u->dest_len);
-        if (n == size) {
-            own->len = (uint16_t)size;
-            own->used = 1;
-            u->next_own = (u->next_own + 1) % UC_OWN;
-            return 0;
-        }
-        if (n < 0 && errno == EINTR)
-            continue;
-        if (n < 0 && (errno == EAGAIN || errno == ENOBUFS) && timeout_ns != 0) {
-            int64_t t = mono_ns();
-            if (!end)
-                end = t + timeout_ns;
-            int64_t left = timeout_ns < 0 ? -1 : end - t;
-            if (timeout_ns < 0 || left > 0) {
-                struct pollfd p = {.fd = u->fd, .events = POLLOUT};
-                struct timespec ts = {.tv_sec = left / 1000000000, .tv_nsec = left % 1000000000};
-                ppoll(&p, 1, left < 0 ? NULL : &ts, NULL);
-                continue;
-            }
-        }
-        if (n < 0 && (errno == EAGAIN || errno == ENOBUFS)) {
-            u->lost++;
-            return 1;
-        }
-        return n < 0 ? -errno : -EIO;
+    int r = sock_send(u->fd, own->bytes, (size_t)size, (struct sockaddr *)&u->dest, u->dest_len, timeout_ns);
+    if (r == 0) {
+        own->len = (uint16_t)size;
+        own->used = 1;
+        u->next_own = (u->next_own + 1) % UC_OWN;
+    } else if (r == 1) {
+        u->lost++;
     }
+    return r;
 }
 
 int uc_recv(void *ctx, canio_frame *f, int64_t timeout_ns)
