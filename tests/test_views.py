@@ -539,6 +539,12 @@ def foxglove_run(tmp_path_factory):
     try:
         view.wait_for(r"foxglove server at ws://127\.0\.0\.1:\d+", 30)
         client.start()
+        # subscribed before the run starts (the view advertises its channels at once): a lockstep
+        # run's cycles may all be sent in less time than a client takes to subscribe
+        end = time.monotonic() + 30
+        while "channel" not in got and "error" not in got and time.monotonic() < end:
+            time.sleep(0.05)
+        before_run = "channel" in got
         idx = real_run(tmp / "run", run_id, hub, 3.0)
         view.wait_for(r"run \S+ ended", 30)
         end = time.monotonic() + 20
@@ -548,7 +554,8 @@ def foxglove_run(tmp_path_factory):
         stop.set()
         client.join(10)
         rc = view.stop()
-    yield {"out": tmp / "run", "idx": idx, "got": got, "view_log": view.text(), "view_rc": rc}
+    yield {"out": tmp / "run", "idx": idx, "got": got, "view_log": view.text(), "view_rc": rc,
+           "subscribed_before_run": before_run}
 
 
 def test_a_foxglove_client_receives_the_recorded_values(foxglove_run):
@@ -556,6 +563,7 @@ def test_a_foxglove_client_receives_the_recorded_values(foxglove_run):
 
     got = foxglove_run["got"]
     assert "error" not in got, got.get("error")
+    assert foxglove_run["subscribed_before_run"], "the view did not advertise /controller/cycles before the run"
     assert got["subprotocol"] == "foxglove.sdk.v1"
     assert {"/controller/cycles", "/plant/cycles", "/events", "/events/log"} <= got["topics"]
     schema = json.loads(got["channel"]["schema"])
@@ -568,8 +576,9 @@ def test_a_foxglove_client_receives_the_recorded_values(foxglove_run):
     rows = rec.rows["controller"]
     by_k = {int(k): i for i, k in enumerate(rows["k"])}
     bins: dict[tuple, list] = {}
-    for _lt, msg in got["messages"]:
+    for _lt, msg in got.get("messages", []):
         bins.setdefault((msg["bin_first_k"], msg["bin_last_k"]), []).append(msg)
+    assert bins, f"the client got no cycle message; the view said: {foxglove_run['view_log'][-400:]}"
     # from the first bin the view saw: a lockstep run in C may be cycling before the view has
     # subscribed, and what it sends from then on is what the view promises
     first = min(k0 for k0, _ in bins)

@@ -20,6 +20,9 @@ the layout in hil/telemetry/layouts/ works on both the live server and a recordi
   /view/stats          once a second: samples received and samples this view missed
   ===================  ===============================================================
 
+All channels are advertised as the server starts, so a client that subscribes before a run
+starts gets that run from its first bin.
+
 Message log time: the run's wall-clock start (``started_unix_ns`` of its info, else the wall
 clock at the first sample minus its ``t``) plus the sample's ``t``, as the recording has it; the
 plots of the layout use the ``t`` field itself as the x axis.
@@ -39,6 +42,7 @@ import time
 import numpy as np
 
 from hil.errors import TelemetryError
+from hil.telemetry.codec import TELEMETRY_DTYPES
 from hil.telemetry.views.decimate import decimate_rows
 from hil.telemetry.views.pipeline import Sink
 
@@ -124,6 +128,10 @@ class FoxgloveSink(Sink):
         self.events_ch = foxglove.Channel("/events", schema=EVENT_SCHEMA, context=self.ctx)
         self.log_ch = LogChannel("/events/log", context=self.ctx)
         self.stats_ch = foxglove.Channel("/view/stats", schema=STATS_SCHEMA, context=self.ctx)
+        # the cycle channels are advertised before the first sample, so a client can subscribe
+        # before the run starts: a lockstep run may be over in less time than a subscription takes
+        for role in TOPICS:
+            self._channel(role, TELEMETRY_DTYPES[role])
         self.messages = 0
         self.last_log_time = None
         self.stats_source = None   # a callable returning pipeline Stats, set by the view
