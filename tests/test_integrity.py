@@ -617,15 +617,6 @@ class Intruder:
 
     def _go(self, procs):
         rid, seen = self.run_id, self.seen
-        logger_pid = procs["logger"].pid
-        self.checks["tcp"] = _listening_cmd(["ss", "-tlnpH"], logger_pid)
-        self.checks["udp"] = _listening_cmd(["ss", "-ulnpH"], logger_pid)
-        self.checks["unix"] = _listening_cmd(["ss", "-xlpH"], logger_pid)
-        paths = [ln.split()[4] for ln in self.checks["unix"]]
-        self.checks["unix_modes"] = {p: (stat.S_IMODE(os.stat(p).st_mode),
-                                         stat.S_IMODE(os.stat(os.path.dirname(p)).st_mode),
-                                         os.stat(os.path.dirname(p)).st_uid) for p in paths}
-        self.checks["other_user"] = {p: connect_as_nobody(p) for p in paths}
         with anonymous(self.public) as reader, anonymous(self.public) as intruder:
             subs = [reader.declare_subscriber(f"hil/{rid}/*/cycles", lambda s: seen["batches"].append(
                         (str(s.key_expr), s.payload.to_bytes()))),
@@ -634,6 +625,17 @@ class Intruder:
                     reader.liveliness().declare_subscriber(f"hil/{rid}/alive/*", lambda s: seen["tokens"].add(
                         str(s.key_expr)), history=True)]
             tokens = [intruder.liveliness().declare_token(alive_key(rid, r)) for r in ("controller", "plant")]
+            # the sockets are looked at once the reader listens: a lockstep run in C may be over
+            # within a second of its start
+            logger_pid = procs["logger"].pid
+            self.checks["tcp"] = _listening_cmd(["ss", "-tlnpH"], logger_pid)
+            self.checks["udp"] = _listening_cmd(["ss", "-ulnpH"], logger_pid)
+            self.checks["unix"] = _listening_cmd(["ss", "-xlpH"], logger_pid)
+            paths = [ln.split()[4] for ln in self.checks["unix"]]
+            self.checks["unix_modes"] = {p: (stat.S_IMODE(os.stat(p).st_mode),
+                                             stat.S_IMODE(os.stat(os.path.dirname(p)).st_mode),
+                                             os.stat(os.path.dirname(p)).st_uid) for p in paths}
+            self.checks["other_user"] = {p: connect_as_nobody(p) for p in paths}
             rounds = 0
             while not self.stop.is_set():
                 n = 100 * rounds
@@ -737,6 +739,7 @@ def test_hil_run_with_an_intruder_records_the_whole_run(tmp_path):
     got = {r: [check_batch(r, b) for k, b in seen["batches"] if k == cycles_key(cfg.run_id, r)]
            for r in ("controller", "plant")}
     assert len(seen["batches"]) == sum(len(v) for v in got.values())  # nothing forged among them
+    assert got["controller"], "the reader without credentials got no controller batch"
     ctl = np.concatenate(got["controller"])["seq"]
     assert np.array_equal(ctl, np.arange(ctl[0], n)), "the reader missed or repeated samples"
     ends = dict((e["role"], e["samples"]) for e in seen["events"] if e["kind"] == "end")
