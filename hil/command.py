@@ -1,7 +1,9 @@
 """The frame of every command (`hil ...` and each `python -m hil...` module).
 
 A `HilError` is something the user can act on: it is printed as one line and the exit code is 2.
-Ctrl-C exits 130. Anything else is a bug: Python prints its traceback and exits 1.
+So is an OSError that names a file (an output directory that is a file, a full disk, a path
+without permission): it is the user's machine, not the bench, that has to change. Ctrl-C exits
+130. Anything else is a bug: Python prints its traceback and exits 1.
 """
 from __future__ import annotations
 
@@ -23,6 +25,22 @@ def call(prog: str, func: Callable[[argparse.Namespace], int], args: argparse.Na
     except HilError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        if exc.filename is None:
+            raise
+        print(f"{prog}: error: {describe_os_error(exc)}", file=sys.stderr)
+        return 2
+
+
+def describe_os_error(exc: OSError) -> str:
+    """One line naming the file: `path: what is wrong`."""
+    what = exc.strerror or type(exc).__name__
+    if isinstance(exc, FileExistsError):
+        what = "a file is there, where a directory is wanted"
+    elif isinstance(exc, NotADirectoryError):
+        what = "a file is on this path, where a directory is wanted"
+    other = f" -> {exc.filename2}" if exc.filename2 else ""
+    return f"{exc.filename}{other}: {what}"
 
 
 def module_main(prog: str, description: str, add_arguments: Callable, run: Callable,

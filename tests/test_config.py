@@ -124,3 +124,17 @@ def test_check_names_the_file_and_the_section_and_validates_a_nested_dataclass()
                               "[x].factor_group.fed: unknown field (did you mean 'feed'?)")
     with pytest.raises(ConfigError, match=r"^f.toml: \[x\]: expected an object of fields, got list$"):
         check(AxisDrive, [], where="f.toml", section="[x]")
+
+
+@pytest.mark.parametrize("argv", [["hil.cli", "run", "--duration", "0.01"], ["hil.cli", "reference", "--duration", "0.01"],
+                                  ["hil.cli", "bench", "--fidelity", "--runs", "1"]])
+@pytest.mark.parametrize("where", ["file", "below a file"])
+def test_an_output_directory_in_the_way_of_a_file_is_one_clear_line(tmp_path, argv, where):
+    blocker = tmp_path / "taken"
+    blocker.write_text("not a directory\n")
+    out = blocker if where == "file" else blocker / "out"
+    r = _run([*argv, "--out", str(out)], tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "error" in ln]  # `hil run` says its bus first
+    assert len(lines) == 1 and str(blocker) in lines[0] and "where a directory is wanted" in lines[0], r.stderr
+    assert blocker.read_text() == "not a directory\n"
