@@ -45,6 +45,7 @@ ROW_RING = 1 << 14      # 3.3 s of a 5 kHz loop that Python may fall behind by (
 EVENT_RING = 4096
 GUARD_NS = 20_000       # realtime: the TPDO wait ends this long before the next deadline
 LEAD_NS = 20_000        # realtime: the loop sleeps to this long before its deadline, then spins
+TICK_AFTER_SYNC_NS = 50_000  # realtime: the kernel's tick this long after a SYNC, once the RPDOs are out (src/cycle.c ctl_first_deadline)
 LOCKSTEP_TPDO_WAIT_S = 0.5
 LOCKSTEP_TPDO_WAIT_MIN_S = 0.1
 LOCKSTEP_WAIT_FACTOR = 20
@@ -95,7 +96,7 @@ class _Ctl(ctypes.Structure):
 
     _fields_ = [("io_ctx", _p), ("io_send", _p), ("io_recv", _p), ("io_recv_batch", _p),
                 ("mode", _i32), ("period_ns", _i64), ("cycles", _i64), ("Ts", _d),
-                ("lead_ns", _i64), ("guard_ns", _i64), ("poll_ns", _i64),
+                ("lead_ns", _i64), ("guard_ns", _i64), ("poll_ns", _i64), ("tick_after_sync_ns", _i64),
                 ("lockstep_cap_ns", _i64), ("lockstep_floor_ns", _i64), ("lockstep_factor", _i64),
                 ("stale_cycles", _i64), ("start_wait_cycles", _i64),
                 ("heartbeat_every", _i64), ("heartbeat_id", _u32), ("end_cycles", _i64),
@@ -116,12 +117,20 @@ class _Ctl(ctypes.Structure):
 def _load():
     lib = native.load("controller_cycle", SOURCES)
     lib.ctl_run.argtypes = (ctypes.POINTER(_Ctl),)
+    lib.ctl_first_deadline.argtypes = (ctypes.c_int64, ctypes.c_int64, ctypes.c_int64)
+    lib.ctl_first_deadline.restype = ctypes.c_int64
     if lib.ctl_size() != ctypes.sizeof(_Ctl):
         raise native.NativeBuildError(f"{SOURCES[0]}: ctl is {lib.ctl_size()} bytes in C, {ctypes.sizeof(_Ctl)} here")
     if lib.ctl_row_size() != CONTROLLER_DTYPE.itemsize or lib.ctl_event_size() != EVENT_DTYPE.itemsize:
         raise native.NativeBuildError(f"{SOURCES[0]}: a row of {lib.ctl_row_size()} bytes, {CONTROLLER_DTYPE.itemsize} "
                                       "expected")
     return lib
+
+
+def first_deadline(now_ns: int, period_ns: int, tick_after_sync_ns: int = TICK_AFTER_SYNC_NS) -> int:
+    """The realtime grid's first deadline [ns, CLOCK_MONOTONIC] for a loop started at `now_ns`
+    (src/cycle.c ctl_first_deadline; a test's seam)."""
+    return int(_load().ctl_first_deadline(now_ns, period_ns, tick_after_sync_ns))
 
 
 class NativeMaster:
@@ -162,6 +171,7 @@ class NativeMaster:
         c.Ts = core.Ts
         c.cycles = -1 if cycles is None else cycles
         c.lead_ns, c.guard_ns, c.poll_ns = lead_ns, guard_ns, poll_us * 1000
+        c.tick_after_sync_ns = TICK_AFTER_SYNC_NS
         c.lockstep_cap_ns = int(LOCKSTEP_TPDO_WAIT_S * 1e9)
         c.lockstep_floor_ns = int(LOCKSTEP_TPDO_WAIT_MIN_S * 1e9)
         c.lockstep_factor = LOCKSTEP_WAIT_FACTOR

@@ -28,6 +28,7 @@ from hil.errors import RunError
 from hil.experiments import run as hilrun
 from hil.faults import parse_spec
 from hil.record import load_record
+from controller_rt.native import TICK_AFTER_SYNC_NS, first_deadline
 from plant_fmu.native import LEAD_NS, lead_after, node_config
 from plant_fmu.plant import Plant
 
@@ -132,6 +133,30 @@ def test_the_cold_start_is_in_step_by_the_10th_sync(tmp_path):
     first = int(k[0])
     print("held in the first 20 cycles:", k[:20][held[:20]].tolist(), idx["timing"].get("invalid_reasons"))
     assert not held[(k >= first + 9) & (k < first + 20)].any()
+
+
+@pytest.mark.parametrize("period_ns", [200_000, 500_000, 1_000_000])
+def test_the_grid_puts_the_kernel_tick_just_after_a_sync(period_ns):
+    """The first deadline is one to two periods ahead, on the phase that puts the tick (at
+    multiples of its period on CLOCK_MONOTONIC) TICK_AFTER_SYNC_NS after a SYNC."""
+    rng = np.random.default_rng(1)
+    for now in [0, 1, period_ns - 1, period_ns, *rng.integers(10**12, 10**14, 200).tolist()]:
+        t0 = first_deadline(now, period_ns)
+        assert period_ns <= t0 - now < 2 * period_ns, (now, t0)
+        assert (t0 + TICK_AFTER_SYNC_NS) % period_ns == 0, (now, t0)
+        assert first_deadline(now, period_ns, -1) == now + period_ns  # any phase: as before
+
+
+@needs_root
+@pytest.mark.timing
+def test_a_realtime_run_sends_its_syncs_on_that_phase(tmp_path):
+    realtime_run(tmp_path, 0.5)
+    c = load_record(tmp_path / "controller.rec")
+    period = round(PERIOD * 1e9)
+    # how long after its grid's deadline each SYNC went out: the wake-up's lateness and the send
+    after = (c["sync_ns"].astype(np.int64) + TICK_AFTER_SYNC_NS) % period
+    print(f"SYNC after its deadline on the tick's phase: p50 {np.median(after) / 1e3:.1f} µs")
+    assert np.median(after) < 15_000
 
 
 def test_the_master_keeps_the_rows_its_loop_pushed_after_python_last_looked(tmp_path):

@@ -32,6 +32,7 @@
 #include <math.h>
 #include <sched.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 #include <time.h>
 
@@ -93,6 +94,7 @@ typedef struct {
     int64_t period_ns, cycles;      /* cycles < 0: until stopped */
     double Ts;                      /* the period [s] */
     int64_t lead_ns, guard_ns, poll_ns;
+    int64_t tick_after_sync_ns;     /* realtime: the grid's phase (ctl_first_deadline); < 0: any */
     int64_t lockstep_cap_ns, lockstep_floor_ns, lockstep_factor;
     int64_t stale_cycles, start_wait_cycles;
     int64_t heartbeat_every;        /* ticks; 0: none */
@@ -576,6 +578,22 @@ static void end_phase(ctl *c, run_state *r, int64_t k, int64_t t0, int controlwo
     (void)r;
 }
 
+/* The first deadline of the realtime grid: a period or two from `now_ns`, on the phase that puts
+ * the kernel's scheduler tick `tick_after_sync_ns` after a SYNC. The tick comes at multiples of
+ * its period on CLOCK_MONOTONIC (the kernel aligns it so, unless booted with skew_tick=1), and its
+ * period (4 ms at HZ=250, 1 ms at HZ=1000) is a multiple of the bench's periods, so it falls at
+ * the same place in the cycle every time it comes: placed after the RPDOs are out, it costs a
+ * loop's idle time instead of delaying a TPDO or a command (docs/realtime.md, "The kernel's
+ * tick"). < 0: a period from now, whatever the phase. */
+int64_t ctl_first_deadline(int64_t now_ns, int64_t period_ns, int64_t tick_after_sync_ns)
+{
+    int64_t t0 = now_ns + period_ns;
+    if (tick_after_sync_ns < 0 || period_ns <= 0)
+        return t0;
+    int64_t want = (period_ns - tick_after_sync_ns % period_ns) % period_ns;
+    return t0 + ((want - t0 % period_ns) % period_ns + period_ns) % period_ns;
+}
+
 int ctl_run(ctl *c)
 {
     run_state r;
@@ -588,7 +606,7 @@ int ctl_run(ctl *c)
     for (int j = 0; j < 8; j++)
         r.out[O_THETA + j] = NAN;
     int64_t cpu0 = cpu_ns();
-    int64_t t0 = mono_ns() + c->period_ns;
+    int64_t t0 = ctl_first_deadline(mono_ns(), c->period_ns, c->mode == MODE_LOCKSTEP ? -1 : c->tick_after_sync_ns);
     int64_t k = 0, slowest = 0, next_heartbeat = 0;
     sample prev_sample, cur;
     int64_t prev_k = -1, prev_sync = 0, prev_real = 0;
