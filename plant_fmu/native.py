@@ -38,7 +38,7 @@ EV_FRAME, EV_OUTSIDE_WINDOW, EV_SYNC_REPEATED, EV_SYNCS_MISSED, EV_SYNC_SKIPPED,
     EV_FMU = range(1, 9)
 COUNTS = ("syncs", "syncs_overtaken", "syncs_missed", "syncs_repeated", "syncs_ignored", "late_rpdo",
           "rpdo_outside_window", "forwarded", "send_lost", "cpu_ns", "malformed", "overdue_steps", "lead_ns",
-          "python_late")
+          "python_late", "syncs_at_wake", "poll_ns")
 
 _i32, _i64, _u32, _d, _p = ctypes.c_int32, ctypes.c_int64, ctypes.c_uint32, ctypes.c_double, ctypes.c_void_p
 _pair = _i32 * 2
@@ -126,6 +126,7 @@ class NativeLoop:
         p.notify_fd = self._notify
         self._thread: threading.Thread | None = None
         self._started = 0.0
+        self.wall_s = 0.0  # how long the loop ran (set by stop)
         self.cpu_share: float | None = None  # the loop thread's CPU time over its wall time
         self.error: BaseException | None = None
         self.result = 0
@@ -185,7 +186,7 @@ class NativeLoop:
         if self._thread is not None:
             self._thread.join(timeout)
         self.fmu.time = self._p.fmu_time
-        wall = time.monotonic() - self._started if self._started else 0.0
+        wall = self.wall_s = time.monotonic() - self._started if self._started else 0.0
         self.cpu_share = self._p.counts[COUNTS.index("cpu_ns")] / 1e9 / wall if wall > 0 else 0.0
 
     @property

@@ -817,7 +817,11 @@ class Plant:
         loop = {"cycle_in": self.cycle_in, "cpu_share": self._native.cpu_share if self._native else None,
                 "lead_us": native["lead_ns"] / 1e3 if native else None,
                 # lockstep: SYNCs answered before Python had acted on the frames handed to it
-                "python_late": native.get("python_late")}
+                "python_late": native.get("python_late"),
+                # realtime: SYNCs already queued when the loop woke for them (its lead was too
+                # short), and the share of the run's time it spent polling for them
+                "syncs_at_wake": native.get("syncs_at_wake"),
+                "poll_share": native["poll_ns"] / 1e9 / self._native.wall_s if native and self._native.wall_s else None}
         return {"cycles": self.k, "counts": self.counts, "detections": self.detections.to_list(), "loop": loop,
                 "disabled_at": self.disabled_at, "injected": self.faults.injected,
                 "drive_states": self.drive_states(),

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from busrig import NO_ENVELOPE
 
+from controller_rt.native import TICK_AFTER_SYNC_NS, first_deadline
 from hil.can import cia
 from hil.can import schedule as cs
 from hil.can.bus import open_bus
@@ -28,7 +29,6 @@ from hil.errors import RunError
 from hil.experiments import run as hilrun
 from hil.faults import parse_spec
 from hil.record import load_record
-from controller_rt.native import TICK_AFTER_SYNC_NS, first_deadline
 from plant_fmu.native import LEAD_NS, lead_after, node_config
 from plant_fmu.plant import Plant
 

@@ -144,6 +144,10 @@ def fidelity(out: Path, runs: int = 10, bus: BusConfig | None = None, pipeline: 
                      "sync_to_rpdo_p99_us": timing.get("sync_to_rpdo_p99_us"),
                      "cpu_share": {role: (loop or {}).get("cpu_share")
                                    for role, loop in (idx.get("loops") or {}).items()},
+                     # SYNCs that were queued when the plant woke for them: its lead was shorter
+                     # than its timer's lateness, and the TPDO waited for the wake-up
+                     "plant_at_wake_fraction": _fraction(((idx.get("loops") or {}).get("plant") or {}).get("syncs_at_wake"),
+                                                         cycles),
                      "stopped": idx.get("outcome") in ("fault", "envelope"),
                      "tpdo_read_p50_us": timing.get("tpdo_read_p50_us"),
                      "invalid_reasons": timing.get("invalid_reasons", []) + ([error.message] if error else []),
@@ -222,6 +226,15 @@ def _machine_cell(m: dict) -> str:
     return f"{m['stalls']}, {m['max_us'] / 1e3:.2f}"
 
 
+def _fraction(n: int | None, cycles: int) -> float | None:
+    return n / cycles if n is not None else None
+
+
+def _at_wake(x: dict) -> str:
+    share = x.get("plant_at_wake_fraction")
+    return f" ({100 * share:.0f} %)" if share is not None else ""
+
+
 def _cpu_cell(x: dict) -> str:
     cpu = x.get("cpu_share") or {}
     return "/".join(_f(100 * v, "{:.0f} %") if v is not None else "–" for v in (cpu.get("controller"), cpu.get("plant")))
@@ -248,7 +261,7 @@ def format_fidelity(r: dict) -> str:
              "a stall of the VM is judged by the verdict, not stopped).", "",
              "| run | bus | verdict | settled εc,rms [µm] | ÷ lockstep | settled εcM [µm] | ÷ lockstep | overruns "
              "| skipped | held | late RPDO | longest stall [ms] | wake p99 [µs] | SYNC→RPDO p50/p99 [µs] "
-             "| plant SYNC→TPDO p50 [µs] | CPU controller/plant | machine alone after: gaps ≥ "
+             "| plant SYNC→TPDO p50 [µs] (SYNCs it woke to) | CPU controller/plant | machine alone after: gaps ≥ "
              f"{stall_budget_s(r['period_s']) * 1e3:g} ms, max [ms] |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for x in r["runs"]:
@@ -257,7 +270,7 @@ def format_fidelity(r: dict) -> str:
                      f"| {_f(x['settled_ec_max_um'])} | {_f(x['max_ratio'])} | {x['overruns']} | {x['skipped_ticks']} "
                      f"| {x['held']} | {x['late_rpdo']} | {_f(x['longest_stall_ms'])} | {_f(x['wake_p99_us'], '{:.1f}')} "
                      f"| {_f(x.get('sync_to_rpdo_p50_us'), '{:.1f}')}/{_f(x.get('sync_to_rpdo_p99_us'), '{:.1f}')} "
-                     f"| {_f(x.get('plant_sync_to_tpdo_p50_us'), '{:.1f}')} | {_cpu_cell(x)} "
+                     f"| {_f(x.get('plant_sync_to_tpdo_p50_us'), '{:.1f}')}{_at_wake(x)} | {_cpu_cell(x)} "
                      f"| {_machine_cell(x.get('machine', {}))} |")
     s = r["summary"]
     t = s["targets"]

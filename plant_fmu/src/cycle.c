@@ -103,7 +103,8 @@ typedef struct {  /* plant_fmu.native.EVENT_DTYPE */
 enum { EV_FRAME = 1, EV_OUTSIDE_WINDOW, EV_SYNC_REPEATED, EV_SYNCS_MISSED, EV_SYNC_SKIPPED, EV_SYNC_IGNORED,
        EV_RPDO_LENGTH, EV_FMU };
 enum { C_SYNCS, C_SKIPPED, C_MISSED, C_REPEATED, C_IGNORED, C_LATE_RPDO, C_OUTSIDE_WINDOW, C_FORWARDED,
-       C_SEND_LOST, C_CPU_NS, C_MALFORMED, C_OVERDUE_STEPS, C_LEAD_NS, C_PYTHON_LATE, C_N = 16 };
+       C_SEND_LOST, C_CPU_NS, C_MALFORMED, C_OVERDUE_STEPS, C_LEAD_NS, C_PYTHON_LATE,
+       C_SYNC_AT_WAKE, C_POLL_NS, C_N = 16 };
 
 typedef struct {
     canio io;
@@ -736,6 +737,14 @@ static int handle(pl *p, pl_run_state *r, canio_frame *batch, int n, double t_re
     return 0;
 }
 
+static int has_sync(const canio_frame *batch, int n)
+{
+    for (int i = 0; i < n; i++)
+        if (plain_id(&batch[i]) == (int)SYNC_ID)
+            return 1;
+    return 0;
+}
+
 /* Everything queued (after waiting up to `wait_ns` for the first frame), in order, with its read time. */
 static int read_batch(pl *p, canio_frame *batch, int64_t wait_ns, double *t_read, double *t_start)
 {
@@ -826,12 +835,15 @@ int pl_run(pl *p, const double *initial_outputs)
              * that comes meanwhile (the RPDO) waits in the socket and wakes no one */
             double due = r.grid_s + (double)p->k * p->period_s;
             double wake_at = due - (double)r.lead_ns * 1e-9;
+            int woke = 0;
             if (real_s() < wake_at) {
                 sleep_until_real(wake_at);
                 follow_lateness(p, &r, real_s() - wake_at);
                 p->counts[C_LEAD_NS] = r.lead_ns;
+                woke = 1;
             }
-            int64_t poll_end = mono_ns() + (int64_t)((due - real_s()) * 1e9) + p->late_ns;
+            int64_t polled_from = mono_ns();
+            int64_t poll_end = polled_from + (int64_t)((due - real_s()) * 1e9) + p->late_ns;
             int n = 0;
             double t_read = 0, t_start = 0;
             while (!n && mono_ns() < poll_end && !p->stop_request) {
@@ -840,7 +852,11 @@ int pl_run(pl *p, const double *initial_outputs)
                     rc = n;
                     goto out;
                 }
+                if (woke && n && has_sync(batch, n))
+                    p->counts[C_SYNC_AT_WAKE]++;  /* it came while the loop slept: the lead was too short */
+                woke = 0;
             }
+            p->counts[C_POLL_NS] += mono_ns() - polled_from;
             while (!n && !p->stop_request) {
                 /* the SYNC is late: wait for it until half a period past the FMU's time, then
                  * step the physics on (a stalled master), and wait again */
