@@ -147,16 +147,35 @@ def test_the_grid_puts_the_kernel_tick_just_after_a_sync(period_ns):
         assert first_deadline(now, period_ns, -1) == now + period_ns  # any phase: as before
 
 
-@needs_root
+@pytest.fixture(scope="module")
+def second_of_realtime(tmp_path_factory):
+    if os.geteuid() != 0:
+        pytest.skip("SCHED_FIFO needs root (make test runs as root in CI)")
+    out = tmp_path_factory.mktemp("realtime")
+    return out, realtime_run(out, 1.0)
+
+
 @pytest.mark.timing
-def test_a_realtime_run_sends_its_syncs_on_that_phase(tmp_path):
-    realtime_run(tmp_path, 0.5)
-    c = load_record(tmp_path / "controller.rec")
+def test_a_realtime_run_sends_its_syncs_on_that_phase(second_of_realtime):
+    out, _idx = second_of_realtime
+    c = load_record(out / "controller.rec")
     period = round(PERIOD * 1e9)
     # how long after its grid's deadline each SYNC went out: the wake-up's lateness and the send
     after = (c["sync_ns"].astype(np.int64) + TICK_AFTER_SYNC_NS) % period
     print(f"SYNC after its deadline on the tick's phase: p50 {np.median(after) / 1e3:.1f} µs")
     assert np.median(after) < 15_000
+
+
+@pytest.mark.timing
+def test_the_plant_polls_before_most_syncs_and_says_so(second_of_realtime):
+    """The plant's lead follows its timer's lateness (its 75th percentile): most SYNCs find its loop
+    polling, and the done report counts those that came while it still slept."""
+    _out, idx = second_of_realtime
+    loop = idx["loops"]["plant"]
+    syncs = idx["cycles"]
+    print({k: loop.get(k) for k in ("lead_us", "syncs_at_wake", "poll_share", "cpu_share")}, "of", syncs)
+    assert 0 <= loop["syncs_at_wake"] <= 0.5 * syncs
+    assert 0 < loop["poll_share"] < loop["cpu_share"]
 
 
 def test_the_master_keeps_the_rows_its_loop_pushed_after_python_last_looked(tmp_path):
