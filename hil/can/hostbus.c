@@ -549,9 +549,16 @@ static void poll_ready(hb_bus *b)
     if (b->n_conns <= HB_DIRECT) {
         int64_t now = mono_ns();
         if (now >= b->next_accept_ns || !b->n_conns) {
+            /* asked first: an accept4() that finds no connection has made and freed a socket
+             * file by the time it says EAGAIN, which costs several syscalls' time */
             b->next_accept_ns = now + HB_ACCEPT_NS;
-            accept_all(b);
-            drain_eventfd(b->pend_fd);
+            struct pollfd pf[2] = {{.fd = b->listen_fd, .events = POLLIN}, {.fd = b->pend_fd, .events = POLLIN}};
+            if (poll(pf, 2, 0) > 0) {
+                if (pf[0].revents)
+                    accept_all(b);
+                if (pf[1].revents)
+                    drain_eventfd(b->pend_fd);
+            }
         }
         for (int i = 0; i < b->n_conns; i++)
             if (!b->conns[i]->n && fill(b, i) < 0)
