@@ -802,6 +802,38 @@ def test_a_role_started_before_its_hub_connects_once_the_hub_is_up(endpoint):
     assert time.monotonic() - t0 >= 0.3
 
 
+def test_a_hub_that_listens_before_it_serves_is_waited_for(endpoint):
+    """A hub's socket may listen before the hub takes sessions: the role tries again rather than
+    take it for a refusal. Here a plain socket listens for 0.5 s, then the hub takes its place."""
+    import socket
+
+    from hil.telemetry.session import open_client_when_up, open_session
+
+    host, port = endpoint.partition("/")[2].rsplit(":", 1)
+    plain = socket.socket()
+    plain.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    plain.bind((host, int(port)))
+    plain.listen()
+    hub: list = []
+
+    def replace():
+        plain.close()
+        hub.append(open_session("router", [endpoint]))
+
+    later = threading.Timer(0.5, replace)
+    t0 = time.monotonic()
+    later.start()
+    try:
+        with open_client_when_up([endpoint], wait_s=10.0):
+            waited = time.monotonic() - t0
+    finally:
+        later.join()
+        plain.close()
+        for h in hub:
+            h.close()
+    assert hub and 0.5 <= waited < 5.0, waited
+
+
 @pytest.mark.parametrize("cpus", [2, 1])
 def test_figures_drawn_beside_each_other_are_all_there_and_a_failed_one_is_not_listed(tmp_path, capfd, monkeypatch,
                                                                                       cpus):

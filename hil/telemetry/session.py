@@ -179,16 +179,24 @@ def _listening(endpoint: str) -> bool:
     return False
 
 
+LISTENING_GRACE_S = 2.0  # a hub whose socket listens gets this long to take the session
+
+
 def open_client_when_up(endpoints: list[str], settings: dict | None = None, wait_s: float = 10.0) -> zenoh.Session:
     """A client session to a hub that may still be starting (a role started beside its logger):
-    tried again every 50 ms while nothing listens at any of the endpoints, for up to `wait_s`. A hub
-    that is up and refuses the session (its credentials) is an error at once."""
-    end = time.monotonic() + wait_s
+    tried again every 50 ms, for up to `wait_s`. A hub whose socket already listens may not take
+    sessions yet (it binds before it serves); one that still refuses the session LISTENING_GRACE_S
+    after it listened (its credentials) is an error then, without the rest of the wait."""
+    now = time.monotonic()
+    end, refused_until = now + wait_s, None
     while True:
         try:
             return open_session("client", endpoints, settings=settings)
         except TelemetryError:
-            if time.monotonic() >= end or any(_listening(ep) for ep in endpoints):
+            now = time.monotonic()
+            if refused_until is None and any(_listening(ep) for ep in endpoints):
+                refused_until = now + LISTENING_GRACE_S
+            if now >= end or (refused_until is not None and now >= refused_until):
                 raise
             time.sleep(0.05)
 
