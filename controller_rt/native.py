@@ -45,7 +45,7 @@ ROW_RING = 1 << 14      # 3.3 s of a 5 kHz loop that Python may fall behind by (
 EVENT_RING = 4096
 GUARD_NS = 20_000       # realtime: the TPDO wait ends this long before the next deadline
 LEAD_NS = 20_000        # realtime: the loop sleeps to this long before its deadline, then spins
-TICK_AFTER_SYNC_NS = 50_000  # realtime: the kernel's tick this long after a SYNC, once the RPDOs are out (src/cycle.c ctl_first_deadline)
+TICK_AFTER_SYNC = 0.5  # realtime: the kernel's tick this share of a period after a SYNC (src/cycle.c ctl_first_deadline)
 LOCKSTEP_TPDO_WAIT_S = 0.5
 LOCKSTEP_TPDO_WAIT_MIN_S = 0.1
 LOCKSTEP_WAIT_FACTOR = 20
@@ -127,10 +127,16 @@ def _load():
     return lib
 
 
-def first_deadline(now_ns: int, period_ns: int, tick_after_sync_ns: int = TICK_AFTER_SYNC_NS) -> int:
+def tick_after_sync_ns(period_ns: int) -> int:
+    """How long after a SYNC the realtime grid puts the kernel's tick [ns]."""
+    return round(period_ns * TICK_AFTER_SYNC)
+
+
+def first_deadline(now_ns: int, period_ns: int, tick_after_ns: int | None = None) -> int:
     """The realtime grid's first deadline [ns, CLOCK_MONOTONIC] for a loop started at `now_ns`
-    (src/cycle.c ctl_first_deadline; a test's seam)."""
-    return int(_load().ctl_first_deadline(now_ns, period_ns, tick_after_sync_ns))
+    (src/cycle.c ctl_first_deadline; a test's seam); `tick_after_ns` < 0: any phase."""
+    after = tick_after_sync_ns(period_ns) if tick_after_ns is None else tick_after_ns
+    return int(_load().ctl_first_deadline(now_ns, period_ns, after))
 
 
 class NativeMaster:
@@ -171,7 +177,7 @@ class NativeMaster:
         c.Ts = core.Ts
         c.cycles = -1 if cycles is None else cycles
         c.lead_ns, c.guard_ns, c.poll_ns = lead_ns, guard_ns, poll_us * 1000
-        c.tick_after_sync_ns = TICK_AFTER_SYNC_NS
+        c.tick_after_sync_ns = tick_after_sync_ns(core.period_ns)
         c.lockstep_cap_ns = int(LOCKSTEP_TPDO_WAIT_S * 1e9)
         c.lockstep_floor_ns = int(LOCKSTEP_TPDO_WAIT_MIN_S * 1e9)
         c.lockstep_factor = LOCKSTEP_WAIT_FACTOR

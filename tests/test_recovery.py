@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from busrig import NO_ENVELOPE
 
-from controller_rt.native import TICK_AFTER_SYNC_NS, first_deadline
+from controller_rt.native import first_deadline, tick_after_sync_ns
 from hil.can import cia
 from hil.can import schedule as cs
 from hil.can.bus import open_bus
@@ -138,12 +138,13 @@ def test_the_cold_start_is_in_step_by_the_10th_sync(tmp_path):
 @pytest.mark.parametrize("period_ns", [200_000, 500_000, 1_000_000])
 def test_the_grid_puts_the_kernel_tick_just_after_a_sync(period_ns):
     """The first deadline is one to two periods ahead, on the phase that puts the tick (at
-    multiples of its period on CLOCK_MONOTONIC) TICK_AFTER_SYNC_NS after a SYNC."""
+    multiples of its period on CLOCK_MONOTONIC) half a period after a SYNC."""
     rng = np.random.default_rng(1)
+    assert tick_after_sync_ns(period_ns) == period_ns // 2
     for now in [0, 1, period_ns - 1, period_ns, *rng.integers(10**12, 10**14, 200).tolist()]:
         t0 = first_deadline(now, period_ns)
         assert period_ns <= t0 - now < 2 * period_ns, (now, t0)
-        assert (t0 + TICK_AFTER_SYNC_NS) % period_ns == 0, (now, t0)
+        assert (t0 + period_ns // 2) % period_ns == 0, (now, t0)
         assert first_deadline(now, period_ns, -1) == now + period_ns  # any phase: as before
 
 
@@ -161,7 +162,7 @@ def test_a_realtime_run_sends_its_syncs_on_that_phase(second_of_realtime):
     c = load_record(out / "controller.rec")
     period = round(PERIOD * 1e9)
     # how long after its grid's deadline each SYNC went out: the wake-up's lateness and the send
-    after = (c["sync_ns"].astype(np.int64) + TICK_AFTER_SYNC_NS) % period
+    after = (c["sync_ns"].astype(np.int64) + tick_after_sync_ns(period)) % period
     print(f"SYNC after its deadline on the tick's phase: p50 {np.median(after) / 1e3:.1f} µs")
     assert np.median(after) < 15_000
 

@@ -582,9 +582,10 @@ static void end_phase(ctl *c, run_state *r, int64_t k, int64_t t0, int controlwo
  * the kernel's scheduler tick `tick_after_sync_ns` after a SYNC. The tick comes at multiples of
  * its period on CLOCK_MONOTONIC (the kernel aligns it so, unless booted with skew_tick=1), and its
  * period (4 ms at HZ=250, 1 ms at HZ=1000) is a multiple of the bench's periods, so it falls at
- * the same place in the cycle every time it comes: placed after the RPDOs are out, it costs a
- * loop's idle time instead of delaying a TPDO or a command (docs/realtime.md, "The kernel's
- * tick"). < 0: a period from now, whatever the phase. */
+ * the same place in the cycle every time it comes. Half a period after a SYNC, both loops are
+ * between their cycles: the commands are out, and neither has woken for the next SYNC yet, so
+ * the tick costs idle time instead of a TPDO, a command or a wake-up (docs/realtime.md, "The
+ * kernel's tick"). < 0: a period from now, whatever the phase. */
 int64_t ctl_first_deadline(int64_t now_ns, int64_t period_ns, int64_t tick_after_sync_ns)
 {
     int64_t t0 = now_ns + period_ns;
