@@ -111,13 +111,13 @@ def test_a_wake_with_50_syncs_queued_costs_at_most_twice_one_with_1(tmp_path):
 
 
 def test_the_realtime_plant_wakes_as_early_as_its_timers_are_late():
-    """The plant wakes before a SYNC is due by its timers' usual lateness (their 75th percentile,
-    plus 5 µs), so that the SYNC finds it polling in most cycles: never by less than the
+    """The plant wakes before a SYNC is due by its timers' usual lateness (their 75th
+    percentile), so that the SYNC finds it polling in most cycles: never by less than the
     configured lead, nor by more than a quarter period, and a stall moves it by one step."""
     rng = np.random.default_rng(1)
     assert lead_after([1e-6] * 2000) == LEAD_NS  # punctual timers: the configured lead
     # late by 0-40 µs, uniformly: the 75th percentile is 30 µs (the mean, 20, would be too early)
-    assert 33_000 <= lead_after(rng.uniform(0, 40e-6, 4000)) <= 37_000
+    assert 28_000 <= lead_after(rng.uniform(0, 40e-6, 4000)) <= 32_000
     steady = [30e-6] * 2000
     assert abs(lead_after([*steady, 0.02]) - lead_after(steady)) <= 500  # a 20 ms stall: one step
     assert lead_after([1e-3] * 2000) == 50_000  # at 0.2 ms: a quarter period at most

@@ -771,19 +771,20 @@ static int handle_seen(pl *p, pl_run_state *r, canio_frame *batch, int n, double
 }
 
 /* The lead follows the loop's own wake-up lateness: its LEAD_QUANTILE (a stochastic quantile
- * estimate, one step of LEAD_STEP_NS a wake-up, so that a stall moves it by one step) plus
- * LEAD_MARGIN_NS, between the configured lead and a quarter period. A host whose timers fire late
- * (a VM's) then has the loop polling when the SYNC comes in most cycles instead of still asleep,
- * and one with punctual timers spins no longer than the configured lead. */
+ * estimate, one step of LEAD_STEP_NS a wake-up, so that a stall moves it by one step), between
+ * the configured lead and a quarter period. A host whose timers fire late (a VM's) then has the
+ * loop polling when the SYNC comes in about three cycles of four, and the fourth answered as it
+ * wakes: a longer lead polls in every cycle for the sake of that one (docs/benchmarks/
+ * 2026-12-25-plant-lead-margin.md). One with punctual timers spins no longer than the configured
+ * lead. */
 #define LEAD_QUANTILE 0.75
 #define LEAD_STEP_NS 500.0
-#define LEAD_MARGIN_NS 5000
 static void follow_lateness(const pl *p, pl_run_state *r, double late_s)
 {
     r->late_q_ns += late_s * 1e9 > r->late_q_ns ? LEAD_STEP_NS * LEAD_QUANTILE : -LEAD_STEP_NS * (1.0 - LEAD_QUANTILE);
     if (r->late_q_ns < 0)
         r->late_q_ns = 0;
-    int64_t lead = (int64_t)r->late_q_ns + LEAD_MARGIN_NS, most = p->period_us * 1000 / 4;
+    int64_t lead = (int64_t)r->late_q_ns, most = p->period_us * 1000 / 4;
     r->lead_ns = lead < p->lead_ns ? p->lead_ns : lead > most ? most : lead;
 }
 
