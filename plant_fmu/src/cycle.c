@@ -774,9 +774,8 @@ static int handle_seen(pl *p, pl_run_state *r, canio_frame *batch, int n, double
  * estimate, one step of LEAD_STEP_NS a wake-up, so that a stall moves it by one step), between
  * the configured lead and a quarter period. A host whose timers fire late (a VM's) then has the
  * loop polling when the SYNC comes in about three cycles of four, and the fourth answered as it
- * wakes: a longer lead polls in every cycle for the sake of that one (docs/benchmarks/
- * 2026-12-25-plant-lead-margin.md). One with punctual timers spins no longer than the configured
- * lead. */
+ * wakes: a longer lead polls in every cycle for the sake of that one (docs/realtime.md). One with
+ * punctual timers spins no longer than the configured lead. */
 #define LEAD_QUANTILE 0.75
 #define LEAD_STEP_NS 500.0
 static void follow_lateness(const pl *p, pl_run_state *r, double late_s)
