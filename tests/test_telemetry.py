@@ -778,14 +778,18 @@ def test_the_logger_waits_a_moment_for_an_end_event_behind_a_liveliness_loss():
 
 # -- a role started beside its hub ------------------------------------------------------------
 
-def test_a_role_started_before_its_hub_connects_once_the_hub_is_up(endpoint):
-    """`hil run` starts the plant beside the logger: the role's session is tried again until the
-    hub listens. Nothing listening for longer than the wait is the usual one-line error, and it
-    comes after the wait, not before."""
+def _connect_as_the_hub_comes_up(endpoint: str, before=lambda: None) -> tuple[list, float]:
+    """A role's session opened while, 0.5 s later, `before()` runs and a hub starts at `endpoint`:
+    (the hub, closed by now, if it started; how long the role waited for it [s])."""
     from hil.telemetry.session import open_client_when_up, open_session
 
     hub: list = []
-    later = threading.Timer(0.5, lambda: hub.append(open_session("router", [endpoint])))
+
+    def start():
+        before()
+        hub.append(open_session("router", [endpoint]))
+
+    later = threading.Timer(0.5, start)
     t0 = time.monotonic()
     later.start()
     try:
@@ -795,6 +799,16 @@ def test_a_role_started_before_its_hub_connects_once_the_hub_is_up(endpoint):
         later.join()
         for h in hub:
             h.close()
+    return hub, waited
+
+
+def test_a_role_started_before_its_hub_connects_once_the_hub_is_up(endpoint):
+    """`hil run` starts the plant beside the logger: the role's session is tried again until the
+    hub listens. Nothing listening for longer than the wait is the usual one-line error, and it
+    comes after the wait, not before."""
+    from hil.telemetry.session import open_client_when_up
+
+    hub, waited = _connect_as_the_hub_comes_up(endpoint)
     assert hub and waited >= 0.5, waited  # it did wait for the hub, and got in
     t0 = time.monotonic()
     with pytest.raises(TelemetryError, match="no telemetry hub"):
@@ -807,30 +821,15 @@ def test_a_hub_that_listens_before_it_serves_is_waited_for(endpoint):
     take it for a refusal. Here a plain socket listens for 0.5 s, then the hub takes its place."""
     import socket
 
-    from hil.telemetry.session import open_client_when_up, open_session
-
     host, port = endpoint.partition("/")[2].rsplit(":", 1)
     plain = socket.socket()
     plain.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     plain.bind((host, int(port)))
     plain.listen()
-    hub: list = []
-
-    def replace():
-        plain.close()
-        hub.append(open_session("router", [endpoint]))
-
-    later = threading.Timer(0.5, replace)
-    t0 = time.monotonic()
-    later.start()
     try:
-        with open_client_when_up([endpoint], wait_s=10.0):
-            waited = time.monotonic() - t0
+        hub, waited = _connect_as_the_hub_comes_up(endpoint, before=plain.close)
     finally:
-        later.join()
         plain.close()
-        for h in hub:
-            h.close()
     assert hub and 0.5 <= waited < 5.0, waited
 
 
