@@ -126,8 +126,8 @@ class NativeLoop:
         p.notify_fd = self._notify
         self._thread: threading.Thread | None = None
         self._started = 0.0
-        self.wall_s = 0.0  # how long the loop ran (set by stop)
         self.cpu_share: float | None = None  # the loop thread's CPU time over its wall time
+        self.poll_share: float | None = None  # realtime: its time polling for SYNCs over its wall time
         self.error: BaseException | None = None
         self.result = 0
         self.setup_report = ""
@@ -186,8 +186,9 @@ class NativeLoop:
         if self._thread is not None:
             self._thread.join(timeout)
         self.fmu.time = self._p.fmu_time
-        wall = self.wall_s = time.monotonic() - self._started if self._started else 0.0
+        wall = time.monotonic() - self._started if self._started else 0.0
         self.cpu_share = self._p.counts[COUNTS.index("cpu_ns")] / 1e9 / wall if wall > 0 else 0.0
+        self.poll_share = self._p.counts[COUNTS.index("poll_ns")] / 1e9 / wall if wall > 0 else 0.0
 
     @property
     def k(self) -> int:

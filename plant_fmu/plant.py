@@ -821,7 +821,7 @@ class Plant:
                 # realtime: SYNCs already queued when the loop woke for them (its lead was too
                 # short), and the share of the run's time it spent polling for them
                 "syncs_at_wake": native.get("syncs_at_wake"),
-                "poll_share": native["poll_ns"] / 1e9 / self._native.wall_s if native and self._native.wall_s else None}
+                "poll_share": self._native.poll_share if self._native else None}
         return {"cycles": self.k, "counts": self.counts, "detections": self.detections.to_list(), "loop": loop,
                 "disabled_at": self.disabled_at, "injected": self.faults.injected,
                 "drive_states": self.drive_states(),
